@@ -16,11 +16,27 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demos": ("covgs_sim.demos:main", "record demonstration and evaluation videos"),
     "perception": ("covgs_perception.__main__:main", "run the perception service"),
     "train": ("covgs_perception.learn.cli:train_main", "train a task function locally"),
-    "eval": ("covgs_shared.evalcli:main", "evaluate selection or robot trials"),
+    "eval": ("covgs_shared.cli:eval_main", "evaluate selection or robot trials"),
     "controller": ("covgs_controller.__main__:main", "run the UVS controller service"),
     "trainer": ("covgs_trainer.__main__:main", "run the trainer REST service"),
     "jobs": ("covgs_trainer.client:main", "submit and follow training jobs over HTTP"),
-    "bench": ("covgs_shared.benchcli:main", "run a benchmark and print its figures"),
+    "bench": ("covgs_shared.cli:bench_main", "run a benchmark and print its figures"),
+    "bridge": ("covgs_shared.conformance:main", "check a robot bridge against the contract"),
+    "camera-bridge": ("covgs_camera_bridge.__main__:main", "publish an OpenCV video source"),
+    "ros2-bridge": ("covgs_ros2_bridge.__main__:main", "connect covgs to a ROS 2 robot"),
+    "demo": ("covgs_shared.demo:main", "the main job: record, train, serve, run trials, report"),
+}
+
+#: second-level dispatch for `covgs eval NAME` and `covgs bench NAME`.
+EVALS: dict[str, tuple[str, str]] = {
+    "selection": ("covgs_perception.learn.evaluate:selection_main", "Acc/ConAcc of selection on videos"),
+    "trials": ("covgs_controller.trials:main", "robot trials with random grasps"),
+}
+BENCHES: dict[str, tuple[str, str]] = {
+    "sim": ("covgs_sim.bench:main", "camera publication rate of the simulator"),
+    "selection": ("covgs_perception.learn.bench:main", "selection frames/s against N keypoints"),
+    "training": ("covgs_perception.learn.bench:training_main", "full CoVGS-IL training time"),
+    "perception": ("covgs_perception.bench:main", "image-to-error latency of the live service"),
 }
 
 
@@ -32,24 +48,44 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _dispatch(table: dict[str, tuple[str, str]], argv: list[str], prog: str) -> int:
+    width = max(len(c) for c in table)
+    usage = "\n".join([f"usage: {prog} NAME [ARGS...]", "", "names:"]
+                      + [f"  {n:<{width}}  {h}" for n, (_, h) in table.items()])
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage)
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in table:
+        print(f"{prog}: unknown name {name!r}\n\n{usage}", file=sys.stderr)
+        return 2
+    module, func = table[name][0].split(":")
+    try:
+        fn = getattr(importlib.import_module(module), func)
+    except (ImportError, AttributeError) as e:
+        print(f"{prog} {name}: not available in this install ({e})", file=sys.stderr)
+        return 2
+    try:
+        return int(fn(rest, prog=f"{prog} {name}") or 0)
+    except ConnectionError as e:  # no router reachable: a message, not a traceback
+        print(f"{prog} {name}: {e}", file=sys.stderr)
+        return 1
+
+
+def eval_main(argv: list[str], prog: str = "covgs eval") -> int:
+    return _dispatch(EVALS, argv, prog)
+
+
+def bench_main(argv: list[str], prog: str = "covgs bench") -> int:
+    return _dispatch(BENCHES, argv, prog)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0
-    name, rest = argv[0], argv[1:]
-    if name not in COMMANDS:
-        print(f"covgs: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
-        return 2
-    target, _ = COMMANDS[name]
-    module, func = target.split(":")
-    try:
-        fn = getattr(importlib.import_module(module), func)
-    except (ImportError, AttributeError) as e:
-        print(f"covgs {name}: not available in this install ({e})", file=sys.stderr)
-        return 2
-    rc = fn(rest, prog=f"covgs {name}")
-    return int(rc or 0)
+    return _dispatch(COMMANDS, argv, "covgs")
 
 
 if __name__ == "__main__":

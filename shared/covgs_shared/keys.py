@@ -12,6 +12,7 @@ Default layout (root ``covgs``, configurable with ``COVGS_ROOT`` or ``--root``):
     covgs/<robot>/controller/state          ControllerState controller
     covgs/<robot>/sim/truth                 Truth          sim -> evaluation only
     covgs/<robot>/describe                  RobotDescription (queryable)
+    covgs/<robot>/sim/reset                 queryable of the sim only: new trial (see covgs_sim)
     covgs/trainer/jobs/<id>/status          JobStatus      trainer
     covgs/trainer/jobs                      queryable: the current job list
     covgs/alive/<service>/<instance>        liveliness token of each running service
@@ -104,6 +105,10 @@ class Keys:
     @property
     def sim_truth(self) -> str:
         return f"{self._r}/sim/truth"
+
+    @property
+    def sim_reset(self) -> str:
+        return f"{self._r}/sim/reset"
 
     @property
     def describe(self) -> str:
