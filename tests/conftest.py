@@ -17,7 +17,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
 from covgs_shared.bus import SessionArgs, open_session
 
 REPO = Path(__file__).resolve().parents[1]

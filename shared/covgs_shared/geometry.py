@@ -107,10 +107,10 @@ def line_angle_deg(y1: np.ndarray, y2: np.ndarray, y3: np.ndarray, y4: np.ndarra
     """Unsigned angle in degrees in [0, 90] between two unoriented image lines. (...,2)x4 -> (...)."""
     d1 = np.asarray(y2, dtype=np.float64) - np.asarray(y1, dtype=np.float64)
     d2 = np.asarray(y4, dtype=np.float64) - np.asarray(y3, dtype=np.float64)
-    c = np.abs(np.sum(d1 * d2, axis=-1)) / np.maximum(
-        np.linalg.norm(d1, axis=-1) * np.linalg.norm(d2, axis=-1), _EPS
-    )
-    return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
+    # atan2 of |cross| and |dot| stays accurate near 0 degrees, where arccos does not
+    cross = np.abs(d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0])
+    dot = np.abs(np.sum(d1 * d2, axis=-1))
+    return np.degrees(np.arctan2(cross, dot))
 
 
 def point_to_segment_distance(y: np.ndarray, ya: np.ndarray, yb: np.ndarray) -> np.ndarray:

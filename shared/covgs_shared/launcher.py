@@ -30,6 +30,7 @@ after ``grace`` seconds, so nothing is left behind.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shlex
 import signal
@@ -111,7 +112,10 @@ def _service(name: str, raw: dict[str, Any], base_dir: Path) -> ServiceSpec:
         raise ComposeError(f"{where}: give exactly one of command or module")
     if "command" in raw:
         cmd = raw["command"]
-        argv = shlex.split(cmd) if isinstance(cmd, str) else [str(c) for c in _expect(cmd, list, f"{where}.command")]
+        if isinstance(cmd, str):
+            argv = shlex.split(cmd)
+        else:
+            argv = [str(c) for c in _expect(cmd, list, f"{where}.command")]
         if argv and argv[0] == "covgs":
             # the launcher's own interpreter, so a venv need not be on PATH
             argv = [sys.executable, "-m", "covgs_shared.cli", *argv[1:]]
@@ -407,10 +411,8 @@ class Launcher:
 
 
 def _signal_group(pid: int, sig: int) -> None:
-    try:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(pid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
 
 
 def default_compose() -> Path:

@@ -86,8 +86,10 @@ def status_main(argv: list[str], prog: str = "covgs status") -> int:
 
 def _summarise(value: Any, depth: int = 0) -> Any:
     if isinstance(value, np.ndarray):
+        if value.size <= 16 and value.dtype.kind == "f":
+            return np.round(value.astype(np.float64), 4).tolist()
         if value.size <= 16:
-            return np.round(value.astype(np.float64), 4).tolist() if value.dtype.kind == "f" else value.tolist()
+            return value.tolist()
         return f"<{value.dtype.str} {list(value.shape)}>"
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: _summarise(getattr(value, f.name), depth + 1) for f in dataclasses.fields(value)}
