@@ -407,8 +407,9 @@ def wait_alive(session: zenoh.Session, keys: keys_mod.Keys, service: str, timeou
     return False
 
 
-def run_forever(node: Node, stop: threading.Event | None = None) -> None:
-    """Block until SIGINT/SIGTERM (or ``stop``), then close the node."""
+def run_forever(node: Node, stop: threading.Event | None = None,
+                before_close: Callable[[], None] | None = None) -> None:
+    """Block until SIGINT/SIGTERM (or ``stop``), call ``before_close``, then close the node."""
     import signal
 
     ev = stop or threading.Event()
@@ -422,7 +423,11 @@ def run_forever(node: Node, stop: threading.Event | None = None) -> None:
         while not ev.wait(0.2):
             pass
     finally:
-        node.close()
+        try:
+            if before_close is not None:
+                before_close()
+        finally:
+            node.close()
 
 
 def iter_samples(session: zenoh.Session, key: str, cls: type[M]) -> Iterator[M]:

@@ -1,0 +1,65 @@
+"""``covgs perception`` / ``python -m covgs_perception``: the perception service."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+from covgs_shared.bus import Node, SessionArgs, add_session_args, run_forever
+
+
+def main(argv: list[str] | None = None, prog: str = "covgs perception") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__)
+    src = p.add_argument_group("model")
+    src.add_argument("--model", help="model file (from `covgs train` or a trainer artifact)")
+    src.add_argument("--trainer-url", help="take the newest SUCCEEDED model of the task from this trainer")
+    src.add_argument("--token", default=None, help="trainer API token, when it requires one")
+    src.add_argument("--wait-model", type=float, default=0.0,
+                     help="with --trainer-url: seconds to keep asking for a first model (0: once)")
+    p.add_argument("--task", default="hammering", help="task whose models this service serves")
+    p.add_argument("--cameras", default="", help="comma-separated cameras of a frame set "
+                   "(default: every camera seen in the first half second)")
+    p.add_argument("--top-p", type=int, default=1, help="instances reported per constraint")
+    p.add_argument("--overlay", action="store_true", help="publish the images with the selection drawn")
+    p.add_argument("--no-follow-jobs", action="store_true",
+                   help="do not switch to new models announced by the trainer")
+    add_session_args(p)
+    ns = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    log = logging.getLogger("covgs.perception")
+
+    from covgs_perception.service import PerceptionService, newest_from_trainer
+
+    node = Node("perception", SessionArgs.from_namespace(ns))
+    svc = PerceptionService(
+        node, task=ns.task, cameras=[c for c in ns.cameras.split(",") if c] or None,
+        overlay=ns.overlay, follow_jobs=not ns.no_follow_jobs, top_p=ns.top_p, token=ns.token,
+    )
+    try:
+        if ns.model:
+            svc.load(ns.model)
+        elif ns.trainer_url:
+            deadline = time.monotonic() + ns.wait_model
+            while True:
+                location = newest_from_trainer(ns.trainer_url, ns.task, ns.token)
+                if location or time.monotonic() >= deadline:
+                    break
+                time.sleep(1.0)
+            if location:
+                svc.load(location)
+            else:
+                log.warning("the trainer has no model for %s yet; waiting for a job to succeed", ns.task)
+    except Exception as e:
+        node.close()
+        print(f"{prog}: cannot load a model: {e}", file=sys.stderr)
+        return 1
+    svc.start()
+    node.ready(f"task {ns.task}")
+    run_forever(node, before_close=svc.stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
