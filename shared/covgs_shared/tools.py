@@ -44,7 +44,7 @@ def status_main(argv: list[str], prog: str = "covgs status") -> int:
     ns = p.parse_args(argv)
     args = SessionArgs.from_namespace(ns)
     keys = args.keys()
-    session = open_session(args)
+    session = open_session(args, timeout=3.0)
     statuses: dict[tuple[str, str], Status] = {}
     lock = threading.Lock()
 
