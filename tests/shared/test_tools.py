@@ -9,7 +9,6 @@ import threading
 from pathlib import Path
 
 import numpy as np
-
 from covgs_shared.bus import Node, wait_alive
 from covgs_shared.messages import JointState
 
