@@ -42,6 +42,7 @@ class Image(Message):
     K: np.ndarray  # 3x3 intrinsics, pixels
     T_world_cam: np.ndarray | None = None  # 4x4, when known
     frame_id: int = 0  # the source's frame number (sim step, capture index)
+    dist: np.ndarray | None = None  # OpenCV distortion coefficients, when the image is raw
 
     def __post_init__(self) -> None:
         if self.encoding not in ENCODINGS:
