@@ -15,6 +15,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from covgs_shared.bus import SessionArgs, open_session
@@ -33,7 +34,7 @@ def covgs_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "covgs_shared.cli", *args]
 
 
-def wait_until(pred, timeout: float = 10.0, poll: float = 0.05, what: str = "condition"):  # type: ignore[no-untyped-def]
+def wait_until(pred: Any, timeout: float = 10.0, poll: float = 0.05, what: str = "condition") -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         value = pred()

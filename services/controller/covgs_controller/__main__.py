@@ -1,0 +1,99 @@
+"""``covgs controller``: the UVS controller service (``--oracle-service`` runs the oracle instead)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from covgs_shared.bus import SessionArgs, add_session_args
+
+from covgs_controller.scaling import parse_scales
+from covgs_controller.service import ERROR_SOURCES, ControllerOptions, ControllerService
+from covgs_controller.uvs import UVSConfig
+
+
+def _joints(text: str) -> list[int] | None:
+    if text.strip() in ("", "all"):
+        return None
+    return [int(p) for p in text.split(",") if p.strip()]
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    d = UVSConfig()
+    p = argparse.ArgumentParser(prog=prog, description="Uncalibrated visual servoing controller.",
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--oracle-service", action="store_true",
+                   help="run the oracle error source instead (its flags: --task, --cameras, --noise-px)")
+    p.add_argument("--errors", choices=sorted(ERROR_SOURCES), default="perception",
+                   help="error source: learned perception or the sim-truth oracle")
+    p.add_argument("--gain", type=float, default=d.gain, help="lambda in q_dot = -lambda J^+ E (1/s)")
+    p.add_argument("--tolerance", type=float, default=d.tolerance,
+                   help="converged when |E_normalised| < this")
+    p.add_argument("--converge-frames", type=int, default=d.converge_frames,
+                   help="frames in a row under tolerance before CONVERGED")
+    p.add_argument("--deadline", type=float, default=0.3, help="HOLD when no fresh error for this long (s)")
+    p.add_argument("--ttl", type=float, default=0.25, help="time-to-live of every command (s)")
+    p.add_argument("--joints", type=_joints, default=None,
+                   help="controlled joint indices, e.g. 0,1,2 (default all)")
+    p.add_argument("--probe-delta", type=float, default=d.probe_delta, help="exploratory joint motion (rad)")
+    p.add_argument("--broyden-alpha", type=float, default=d.broyden_alpha, help="Broyden step size in (0, 1]")
+    p.add_argument("--cond-max", type=float, default=d.cond_max,
+                   help="roll back Jacobian updates above this condition number")
+    p.add_argument("--max-step", type=float, default=d.max_step,
+                   help="max joint step per control period (rad)")
+    p.add_argument("--max-velocity", type=float, default=d.max_velocity,
+                   help="joint speed limit (rad/s) when the robot's description gives none")
+    p.add_argument("--null-gain", type=float, default=d.null_gain,
+                   help="joint-limit avoidance gain in the null space")
+    p.add_argument("--period", type=float, default=d.period, help="control period assumed until measured (s)")
+    p.add_argument("--scale", type=parse_scales, default={},
+                   help="per-form error divisors, e.g. point_to_point=560,parallel=1 "
+                        "(default: focal length for pixels, 1 for sines)")
+    p.add_argument("--focal", type=float, default=500.0,
+                   help="focal length (px) for cameras the description lacks")
+    p.add_argument("--describe-timeout", type=float, default=3.0,
+                   help="how long to wait for the robot description (s)")
+    p.add_argument("--instance", default=None, help="instance id in the liveliness token (default random)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    add_session_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--oracle-service" in argv:
+        from covgs_controller import oracle
+
+        return oracle.main([a for a in argv if a != "--oracle-service"], prog=f"{prog} --oracle-service")
+    ns = build_parser(prog).parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if ns.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    cfg = UVSConfig(gain=ns.gain, tolerance=ns.tolerance, converge_frames=ns.converge_frames,
+                    probe_delta=ns.probe_delta, broyden_alpha=ns.broyden_alpha, cond_max=ns.cond_max,
+                    max_step=ns.max_step, max_velocity=ns.max_velocity, null_gain=ns.null_gain,
+                    period=ns.period)
+    if not 0 < cfg.broyden_alpha <= 1:
+        print(f"{prog}: --broyden-alpha must be in (0, 1]", file=sys.stderr)
+        return 2
+    opts = ControllerOptions(errors=ns.errors, uvs=cfg, deadline=ns.deadline, ttl=ns.ttl,
+                             joints=ns.joints, scales=ns.scale, default_focal=ns.focal,
+                             describe_timeout=ns.describe_timeout)
+    svc = ControllerService(SessionArgs.from_namespace(ns), opts, instance=ns.instance)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    svc.start()
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        # threads first, then the session they publish on
+        svc.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,477 @@
+"""``covgs eval trials``: hammering trials with random grasps, through the real services.
+
+One private deployment per run (unless ``--connect`` names one): a router, the simulator in
+lockstep (``covgs sim --clock lockstep``), the error source (the oracle, or learned
+perception with ``--errors perception --model M``) and, for every trial, a fresh controller.
+A trial:
+
+1. start ``covgs controller --errors <source>`` and wait for its token;
+2. ``sim/reset`` with ``{"seed", "hammer"}``: a new random grasp; the reply is the first Truth;
+3. if no error for the new frame follows within a second, publish one zero command, which is
+   how a lockstep sim is asked for its next frame;
+4. watch ``sim/truth`` and ``controller/state`` until the controller reports CONVERGED or
+   FAULT, or ``--max-sim-time`` (60 s) of simulated time has passed (a wall-clock bound backs
+   this up); stop the controller.
+
+The trial succeeds when, at the frame where it ended, the striking face's centre is within the
+face's radius (``truth.radii['hammer.face_center']``, from ``hammer.yaml``) of the nail's top
+and the head axis is within ``--max-angle`` (10) degrees of the nail's axis
+(:mod:`covgs_controller.metrics`).
+
+Output (``--json OUT``)::
+
+    {"config": {...}, "results": [{"method", "hammer", "cameras", "trials", "success_rate",
+      "successes", "steps_to_converge": {median, mean, max}, "final_distance_mm": {...},
+      "final_angle_deg": {...}, "details": [{"trial", "seed", "success", "phase", "steps",
+      "sim_time", "wall_time", "distance_m", "radius_m", "angle_deg", "strike_angle_deg",
+      "first_success_step", "detail"}, ...]}, ...]}
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+from covgs_shared.bus import SessionArgs, add_session_args, alive, open_session
+from covgs_shared.messages import ControllerState, GeometricError, JointCommand, Truth
+from covgs_shared.wire import WireError, decode_as
+
+from covgs_controller.metrics import trial_errors
+
+FINAL_PHASES = ("CONVERGED", "FAULT")
+
+
+# ---------------------------------------------------------------------------- error sources
+
+
+@dataclass(frozen=True)
+class ErrorSource:
+    """How to start an error source and which token says it is up."""
+
+    name: str  # the controller's --errors value
+    service: str  # its liveliness service name
+    argv: Callable[[argparse.Namespace], list[str]]
+    method: Callable[[argparse.Namespace], str]
+
+
+def _oracle_argv(ns: argparse.Namespace) -> list[str]:
+    return [sys.executable, "-u", "-m", "covgs_controller.oracle", *ns.source_arg]
+
+
+def _perception_argv(ns: argparse.Namespace) -> list[str]:
+    if not ns.model:
+        raise SystemExit("--errors perception needs --model M")
+    return [sys.executable, "-u", "-m", "covgs_perception", "--model", ns.model, *ns.source_arg]
+
+
+#: adding an error source is one entry here (and a key + token in the controller)
+SOURCES = {
+    "oracle": ErrorSource("oracle", "oracle", _oracle_argv, lambda ns: "uvs+oracle"),
+    "perception": ErrorSource("perception", "perception", _perception_argv,
+                              lambda ns: f"covgs-il+uvs:{Path(ns.model).stem if ns.model else '?'}"),
+}
+
+
+# ---------------------------------------------------------------------------- processes
+
+
+class Services:
+    """Child processes in their own process groups, logs in one folder, always cleaned up."""
+
+    def __init__(self, log_dir: Path, env: dict[str, str]) -> None:
+        self.log_dir = log_dir
+        self.env = env
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
+        log = (self.log_dir / f"{name}.log").open("ab")
+        log.write(f"$ {shlex.join(argv)}\n".encode())
+        log.flush()
+        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             start_new_session=True, env=self.env)
+        self.procs[name] = p
+        return p
+
+    def stop(self, name: str, grace: float = 5.0) -> None:
+        p = self.procs.pop(name, None)
+        if p is None or p.poll() is not None:
+            return
+        _signal(p.pid, signal.SIGINT)
+        try:
+            p.wait(grace)
+        except subprocess.TimeoutExpired:
+            _signal(p.pid, signal.SIGKILL)
+            p.wait()
+
+    def check(self, name: str) -> None:
+        p = self.procs.get(name)
+        if p is not None and p.poll() is not None:
+            raise RuntimeError(f"{name} exited with code {p.returncode}; see {self.log_dir / name}.log")
+
+    def stop_all(self) -> None:
+        for name in reversed(list(self.procs)):
+            self.stop(name)
+
+
+def _signal(pid: int, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(pid, sig)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _covgs(*args: str) -> list[str]:
+    return [sys.executable, "-u", "-m", "covgs_shared.cli", *args]
+
+
+def resolve_cameras(value: str) -> str:
+    """``stereo`` / ``mono`` (the sim's shipped files) or a path."""
+    p = Path(value)
+    if p.suffix in (".yaml", ".yml"):
+        return str(p.resolve())
+    from covgs_sim.cameras import CAMERAS_DIR
+
+    f = Path(CAMERAS_DIR) / f"{value}.yaml"
+    if not f.exists():
+        raise SystemExit(f"no camera file {value!r} (looked for {f})")
+    return str(f)
+
+
+# ---------------------------------------------------------------------------- watching
+
+
+class Watcher:
+    """What a trial needs to see: truths by frame, controller states, error frames."""
+
+    def __init__(self, session: zenoh.Session, args: SessionArgs, error_key: str) -> None:
+        keys = args.keys()
+        self.cond = threading.Condition()
+        self.truths: dict[int, Truth] = {}
+        self.latest_truth: Truth | None = None
+        self.states: list[ControllerState] = []
+        self.last_error_seq = -1
+        self._subs = [
+            session.declare_subscriber(keys.sim_truth, self._cb(Truth, self._on_truth)),
+            session.declare_subscriber(keys.controller_state, self._cb(ControllerState, self._on_state)),
+            session.declare_subscriber(error_key, self._cb(GeometricError, self._on_error)),
+        ]
+
+    def _cb(self, cls: Any, fn: Callable[[Any], None]) -> Callable[[zenoh.Sample], None]:
+        def inner(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode_as(cls, sample.payload.to_bytes())
+            except WireError:
+                return
+            with self.cond:
+                fn(msg)
+                self.cond.notify_all()
+        return inner
+
+    def _on_truth(self, t: Truth) -> None:
+        self.truths[t.frame_id] = t
+        if len(self.truths) > 256:
+            for k in sorted(self.truths)[:-128]:
+                del self.truths[k]
+        self.latest_truth = t
+
+    def _on_state(self, s: ControllerState) -> None:
+        self.states.append(s)
+
+    def _on_error(self, e: GeometricError) -> None:
+        self.last_error_seq = max(self.last_error_seq, e.image_seq)
+
+    def wait(self, pred: Callable[[], Any], timeout: float) -> Any:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                v = pred()
+                left = deadline - time.monotonic()
+                if v or left <= 0:
+                    return v
+                self.cond.wait(min(left, 0.5))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+# ---------------------------------------------------------------------------- trials
+
+
+@dataclass
+class TrialResult:
+    trial: int
+    seed: int
+    success: bool
+    phase: str
+    steps: int
+    sim_time: float
+    wall_time: float
+    distance_m: float
+    radius_m: float
+    angle_deg: float
+    strike_angle_deg: float
+    first_success_step: int | None
+    detail: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"median": None, "mean": None, "max": None}
+    a = np.asarray(values, dtype=np.float64)
+    return {"median": float(np.median(a)), "mean": float(np.mean(a)), "max": float(np.max(a))}
+
+
+class TrialRunner:
+    def __init__(self, ns: argparse.Namespace, args: SessionArgs, services: Services) -> None:
+        self.ns = ns
+        self.args = args
+        self.keys = args.keys()
+        self.services = services
+        self.source = SOURCES[ns.errors]
+        self.session = open_session(args)
+        error_key = self.keys.oracle_error if ns.errors == "oracle" else self.keys.perception_error
+        self.watch = Watcher(self.session, args, error_key)
+        self.kick_pub = self.session.declare_publisher(self.keys.cmd_joint_velocity)
+        self.joint_names: list[str] = []
+
+    def close(self) -> None:
+        self.watch.close()
+        self.kick_pub.undeclare()
+        self.session.close()
+
+    def _wait_alive(self, service: str, timeout: float, proc: str | None = None,
+                    instance: str | None = None) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if proc:
+                self.services.check(proc)
+            live = alive(self.session, self.keys, service, timeout=0.5)
+            if live and (instance is None or (service, instance) in live):
+                return
+            self.watch.wait(lambda: False, 0.1)
+        raise RuntimeError(f"{service} did not come up in {timeout:.0f} s")
+
+    def reset(self, seed: int, hammer: str) -> Truth:
+        payload = msgpack.packb({"seed": seed, "hammer": hammer}, use_bin_type=True)
+        for _ in range(3):
+            for reply in self.session.get(self.keys.sim_reset, payload=payload, timeout=30.0):
+                if reply.ok is not None:
+                    return decode_as(Truth, reply.ok.payload.to_bytes())
+                why = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "?"
+                raise RuntimeError(f"sim reset failed: {why}")
+        raise RuntimeError("the simulator did not answer sim/reset")
+
+    def kick(self) -> None:
+        """One zero command: a lockstep sim answers it with its next frame."""
+        n = len(self.joint_names) or 7
+        cmd = JointCommand(velocities=np.zeros(n), ttl=0.1, names=list(self.joint_names),
+                           source="trials", stamp=time.time())
+        self.kick_pub.put(cmd.encode())
+
+    def run_trial(self, hammer: str, trial: int, seed: int) -> TrialResult:
+        ns = self.ns
+        name = f"ctl-{hammer}-{trial}-{uuid.uuid4().hex[:4]}"
+        argv = _covgs("controller", "--errors", self.source.name, "--instance", name,
+                      *ns.controller_arg, *self.args.to_argv())
+        self.services.start("controller", argv)
+        wall0 = time.monotonic()
+        try:
+            self._wait_alive("controller", 60.0, proc="controller", instance=name)
+            t0 = self.reset(seed, hammer)
+            f0 = t0.frame_id
+            with self.watch.cond:
+                self.watch.states.clear()
+            got = self.watch.wait(lambda: self.watch.last_error_seq >= f0, 1.5)
+            if not got:
+                self.kick()
+            first_ok: int | None = None
+            checked = f0 - 1
+            final: ControllerState | None = None
+            wall_limit = wall0 + ns.max_wall
+
+            def done() -> bool:
+                nonlocal final
+                for s in self.watch.states:
+                    if s.phase in FINAL_PHASES and s.error_seq >= f0:
+                        final = s
+                        return True
+                t = self.watch.latest_truth
+                return bool(t is not None and t.frame_id >= f0 and t.stamp - t0.stamp >= ns.max_sim_time)
+
+            while time.monotonic() < wall_limit:
+                if self.watch.wait(done, 1.0):
+                    break
+                self.services.check("controller")
+                # the success criterion per frame, for the first frame it held
+                with self.watch.cond:
+                    frames = sorted(k for k in self.watch.truths if k > checked)
+                    for k in frames:
+                        if first_ok is None and trial_errors(self.watch.truths[k]).success(ns.max_angle):
+                            first_ok = k - f0
+                        checked = k
+            with self.watch.cond:
+                if final is not None and final.error_seq in self.watch.truths:
+                    end = self.watch.truths[final.error_seq]
+                else:
+                    end = self.watch.latest_truth or t0
+                for k in sorted(k for k in self.watch.truths if k > checked):
+                    if first_ok is None and trial_errors(self.watch.truths[k]).success(ns.max_angle):
+                        first_ok = k - f0
+                phase = final.phase if final is not None else (
+                    self.watch.states[-1].phase if self.watch.states else "?")
+                detail = final.detail if final is not None else (
+                    "timeout" if time.monotonic() >= wall_limit else "sim time limit")
+        finally:
+            self.services.stop("controller")
+        err = trial_errors(end)
+        in_time = end.stamp - t0.stamp <= ns.max_sim_time + 1e-6
+        return TrialResult(
+            trial=trial, seed=seed, success=err.success(ns.max_angle) and in_time,
+            phase=phase, steps=end.frame_id - f0, sim_time=end.stamp - t0.stamp,
+            wall_time=time.monotonic() - wall0, distance_m=err.distance_m, radius_m=err.radius_m,
+            angle_deg=err.angle_deg, strike_angle_deg=err.strike_angle_deg,
+            first_success_step=first_ok, detail=detail,
+        )
+
+
+def summarise(method: str, hammer: str, cameras: str, results: list[TrialResult]) -> dict[str, Any]:
+    ok = [r for r in results if r.success]
+    conv = [float(r.steps) for r in results if r.phase == "CONVERGED"]
+    return {
+        "method": method, "hammer": hammer, "cameras": cameras, "trials": len(results),
+        "successes": len(ok), "success_rate": len(ok) / len(results) if results else math.nan,
+        "steps_to_converge": _stats(conv),
+        "final_distance_mm": _stats([1e3 * r.distance_m for r in results]),
+        "final_angle_deg": _stats([r.angle_deg for r in results]),
+        "details": [{k: v for k, v in r.__dict__.items() if k != "extra"} for r in results],
+    }
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description="Hammering trials with random grasps.",
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--errors", choices=sorted(SOURCES), default="oracle")
+    p.add_argument("--model", default=None, help="perception model (with --errors perception)")
+    p.add_argument("--hammers", default="A,B,C,D")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--cameras", default="stereo", help="stereo | mono | a camera YAML file")
+    p.add_argument("--seed", type=int, default=0, help="trial t of hammer h uses seed + 1000 h + t")
+    p.add_argument("--period", type=float, default=0.1, help="the lockstep sim's control period (s)")
+    p.add_argument("--max-sim-time", type=float, default=60.0, help="simulated seconds per trial")
+    p.add_argument("--max-wall", type=float, default=300.0, help="wall-clock bound per trial (s)")
+    p.add_argument("--max-angle", type=float, default=10.0, help="success: head axis within this (deg)")
+    p.add_argument("--json", default=None, help="write the results here")
+    p.add_argument("--controller-arg", action="append", default=[],
+                   help="extra flag for every controller (repeat; e.g. --controller-arg=--gain=1.5)")
+    p.add_argument("--sim-arg", action="append", default=[], help="extra flag for the simulator")
+    p.add_argument("--source-arg", action="append", default=[], help="extra flag for the error source")
+    p.add_argument("--log-dir", default=None, help="service logs (default: a temporary folder)")
+    add_session_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
+    ns = build_parser(prog).parse_args(sys.argv[1:] if argv is None else argv)
+    hammers = [h.strip() for h in ns.hammers.split(",") if h.strip()]
+    cameras_file = resolve_cameras(ns.cameras)
+    cameras_name = Path(cameras_file).stem
+    log_dir = Path(ns.log_dir or tempfile.mkdtemp(prefix="covgs-trials-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    args = SessionArgs.from_namespace(ns)
+    env = dict(os.environ)
+    services = Services(log_dir, env)
+    own_router = not args.connect
+    if own_router:
+        # a private deployment: nothing else on the machine sees or disturbs these trials
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        args = SessionArgs(mode="client", connect=[endpoint], no_multicast_scouting=True,
+                           root=args.root or f"trials{uuid.uuid4().hex[:6]}", robot=args.robot)
+        services.env["COVGS_ROOT"] = str(args.root)
+    source = SOURCES[ns.errors]
+    results: list[dict[str, Any]] = []
+    runner: TrialRunner | None = None
+    t_start = time.monotonic()
+    try:
+        if own_router:
+            services.start("router", _covgs("router", "--listen", args.connect[0],
+                                            "--no-multicast-scouting", "--root", str(args.root)))
+        services.start("sim", _covgs("sim", "--clock", "lockstep", "--period", str(ns.period),
+                                     "--cameras", cameras_file, "--hammer", hammers[0],
+                                     "--seed", str(ns.seed),
+                                     # frames come from commands only, not from waiting
+                                     "--lockstep-timeout", "3600", *ns.sim_arg, *args.to_argv()))
+        services.start(source.name, [*source.argv(ns), *args.to_argv()])
+        runner = TrialRunner(ns, args, services)
+        runner._wait_alive("sim", 120.0, proc="sim")
+        runner._wait_alive(source.service, 120.0, proc=source.name)
+        from covgs_shared.messages import RobotDescription
+
+        desc = runner.session.get(runner.keys.describe, timeout=10.0)
+        for reply in desc:
+            if reply.ok is not None:
+                d = decode_as(RobotDescription, reply.ok.payload.to_bytes())
+                runner.joint_names = list(d.joint_names)
+        method = source.method(ns)
+        print(f"{prog}: {method}, cameras {cameras_name}, hammers {','.join(hammers)}, "
+              f"{ns.trials} trials each; logs in {log_dir}", flush=True)
+        for hi, hammer in enumerate(hammers):
+            trial_results = []
+            for t in range(ns.trials):
+                seed = ns.seed + 1000 * hi + t
+                r = runner.run_trial(hammer, t, seed)
+                trial_results.append(r)
+                first = "-" if r.first_success_step is None else str(r.first_success_step)
+                print(f"  {hammer} #{t:<2} seed {seed:<5} {'OK  ' if r.success else 'FAIL'} "
+                      f"{r.phase:<9} steps {r.steps:<4} first-ok {first:<4} "
+                      f"d {1e3 * r.distance_m:6.1f} mm (r {1e3 * r.radius_m:.0f})  "
+                      f"angle {r.angle_deg:5.1f} deg  wall {r.wall_time:5.1f} s  {r.detail}", flush=True)
+            summary = summarise(method, hammer, cameras_name, trial_results)
+            results.append(summary)
+            print(f"{hammer}: success {summary['successes']}/{summary['trials']} "
+                  f"({100 * summary['success_rate']:.0f}%), median steps "
+                  f"{summary['steps_to_converge']['median']}", flush=True)
+    finally:
+        if runner is not None:
+            runner.close()
+        services.stop_all()
+    out = {
+        "config": {"errors": ns.errors, "model": ns.model, "cameras": cameras_name,
+                   "cameras_file": cameras_file, "hammers": hammers, "trials": ns.trials,
+                   "seed": ns.seed, "period": ns.period, "max_sim_time": ns.max_sim_time,
+                   "max_angle_deg": ns.max_angle, "controller_args": ns.controller_arg,
+                   "wall_time": time.monotonic() - t_start, "logs": str(log_dir)},
+        "results": results,
+    }
+    if ns.json:
+        Path(ns.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(ns.json).write_text(json.dumps(out, indent=2))
+    print("\nmethod            hammer  cameras  success")
+    for row in results:
+        print(f"{row['method']:<17} {row['hammer']:<7} {row['cameras']:<8} "
+              f"{row['successes']}/{row['trials']}")
+    return 0

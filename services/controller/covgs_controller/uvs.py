@@ -1,0 +1,544 @@
+"""Uncalibrated visual servoing: the maths of the controller, pure numpy (no zenoh).
+
+The plant is an unknown map from the controlled joints ``q`` (n,) to the normalised task
+error ``E(q)`` (m,) (see :mod:`covgs_controller.scaling`). Nothing is calibrated: the
+controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motions.
+
+1. Exploration (phase EXPLORE). Hold still for a few frames to measure the noise level
+   ``sigma = ||std(E)||``; then, for each joint j, move to ``q0 + d e_j`` and ``q0 - d e_j``
+   (clipped to the joint limits) and take the central difference over the *measured* joint
+   positions, less what the joints probed before moved meanwhile::
+
+       J[:, j] = (E+ - E- - sum_{k != j} J[:, k] (q+_k - q-_k)) / (q+_j - q-_j)
+
+   A probe whose change ``||E+ - E-||`` is below ``k * sqrt(2) * sigma`` is noise: it is
+   rejected and repeated with ``d`` doubled (up to a cap). A joint that never moves the error
+   measurably keeps a zero column.
+2. Broyden rank-1 update on every frame (phase SERVO), with the secant of the last motion::
+
+       J <- J + alpha * (dE - J dq) dq^T / (dq^T dq),   alpha in (0, 1]
+
+   With ``alpha = 1`` the new J maps ``dq`` exactly to ``dE``. An update that makes
+   ``cond(J)`` exceed the limit is rolled back (the last well-conditioned J is kept); the
+   condition is taken over the task's rank r, the singular values that exploration found above
+   ``rcond`` of the largest (stereo pixel errors of one 3-D point span fewer dimensions than
+   they have components). Several roll-backs in a row, an error growing for several frames
+   in a row, or one that fell by less than ``stall_drop`` over ``stall_frames`` frames
+   trigger a new exploration.
+3. Control law, a velocity command over the free joints f::
+
+       q_dot_f = -lambda * J_f^#(E) + (I - J_f^+ J_f) * k_null * z(q)
+
+   ``J^#`` is the damped least-squares inverse ``V diag(s / (s^2 + mu^2)) U^T`` with the
+   damping ``mu^2 = (1 - (s_min / s0)^2) mu_max^2`` switched on only when the smallest kept
+   singular value ``s_min`` falls below ``s0`` (Nakamura and Hanafusa 1986): the exact
+   pseudo-inverse away from singularities, bounded speed near them; singular values under
+   ``rcond * s_max`` are dropped. Where joints are redundant (n > rank) the second term moves
+   the arm in the estimated null space away from its joint limits (``z = -grad H``, H a cost
+   that is zero in the middle of each joint's range and grows in the outer ``limit_zone``;
+   Liegeois 1977). Joint clamping: a joint whose next step would cross its limit is taken out
+   of f and the rest re-solved. The result is scaled down as a whole (direction kept) to the
+   per-joint speed limits and a maximum joint step per control period, then clipped so that
+   no joint leaves its limits.
+4. CONVERGED when ``||E|| < tolerance`` for ``converge_frames`` frames in a row; back to SERVO
+   when it exceeds ``hysteresis * tolerance``.
+
+The controller is driven by observations, never by a clock: :meth:`UVSController.step` takes
+one (error, joints, stamp) sample and returns one velocity command, so a lockstep plant gets
+exactly one command per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable, Generator
+from dataclasses import dataclass
+
+import numpy as np
+
+#: (normalised error (m,), controlled joint positions (n,))
+Obs = tuple[np.ndarray, np.ndarray]
+
+PHASE_IDLE = "IDLE"
+PHASE_EXPLORE = "EXPLORE"
+PHASE_SERVO = "SERVO"
+PHASE_CONVERGED = "CONVERGED"
+PHASE_FAULT = "FAULT"
+
+
+# ---------------------------------------------------------------------------- Jacobians
+
+
+def numerical_jacobian(f: Callable[[np.ndarray], np.ndarray], q: np.ndarray,
+                       delta: float = 1e-4) -> np.ndarray:
+    """Central-difference Jacobian ``J[:, j] = (f(q + d e_j) - f(q - d e_j)) / (2 d)``.
+
+    Shapes: f (n,) -> (m,), q (n,) -> J (m, n).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    cols = []
+    for j in range(q.shape[0]):
+        step = np.zeros_like(q)
+        step[j] = delta
+        cols.append((np.asarray(f(q + step)) - np.asarray(f(q - step))) / (2.0 * delta))
+    return np.stack(cols, axis=1)
+
+
+def broyden_update(J: np.ndarray, dq: np.ndarray, de: np.ndarray, alpha: float = 1.0) -> np.ndarray:
+    """Broyden's rank-1 secant update ``J + alpha (dE - J dq) dq^T / (dq^T dq)``.
+
+    With ``alpha = 1`` the result satisfies the secant condition ``J' dq = dE`` and changes J
+    only along ``dq`` (the least change in Frobenius norm that does).
+
+    Shapes: J (m, n), dq (n,), de (m,) -> (m, n).
+    """
+    dq = np.asarray(dq, dtype=np.float64)
+    de = np.asarray(de, dtype=np.float64)
+    denom = float(dq @ dq)
+    if denom <= 0.0:
+        return np.array(J, dtype=np.float64)
+    return J + alpha * np.outer(de - J @ dq, dq) / denom
+
+
+def condition_number(J: np.ndarray, rank: int | None = None) -> float:
+    """``s_1 / s_r``: over the first ``rank`` singular values (default all min(m, n) of them);
+    inf when that many are not there.
+
+    A task may have fewer dimensions than error components (four stereo pixel errors of one
+    3-D point span three), so its Jacobian's last singular values are zero by nature; ``rank``
+    says how many the task has. Shapes: J (m, n) -> scalar.
+    """
+    if J.size == 0:
+        return math.inf
+    s = np.linalg.svd(J, compute_uv=False)
+    r = s.shape[0] if rank is None else max(1, min(int(rank), s.shape[0]))
+    if not np.all(np.isfinite(s)) or s[r - 1] <= s[0] * np.finfo(np.float64).eps:
+        return math.inf
+    return float(s[0] / s[r - 1])
+
+
+def task_rank(J: np.ndarray, rcond: float) -> int:
+    """How many singular values of J exceed ``rcond * s_max``. Shapes: J (m, n) -> int."""
+    s = np.linalg.svd(J, compute_uv=False)
+    return int(np.sum(s > rcond * s[0])) if s.size and s[0] > 0 else 0
+
+
+def dls_pinv(J: np.ndarray, sigma0: float = 0.02, mu_max: float = 0.02,
+             rcond: float = 0.0) -> np.ndarray:
+    """Damped least-squares inverse ``V diag(s / (s^2 + mu^2)) U^T``.
+
+    ``mu^2 = (1 - (s_min/sigma0)^2) mu_max^2`` when ``s_min < sigma0``, else 0 (plain
+    pseudo-inverse). Singular values under ``rcond * s_max`` are dropped first: they are
+    directions the task does not have (four stereo pixel errors of one 3-D point span only
+    three dimensions), where an estimated J holds nothing but estimation error.
+
+    Shapes: J (m, n) -> (n, m).
+    """
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    keep = s > rcond * (s[0] if s.size else 0.0)
+    kept = s[keep]
+    s_min = float(kept[-1]) if kept.size else 0.0
+    mu2 = 0.0 if s_min >= sigma0 else (1.0 - (s_min / sigma0) ** 2) * mu_max**2
+    denom = s**2 + mu2
+    inv = np.divide(s, denom, out=np.zeros_like(s), where=keep & (denom > 0))
+    return (Vt.T * inv) @ U.T
+
+
+def null_space_projector(J: np.ndarray, rcond: float = 1e-6) -> np.ndarray:
+    """``I - J^+ J``: joint motions that leave the (estimated) error unchanged to first order
+    (singular values under ``rcond * s_max`` count as zero). Shapes: J (m, n) -> (n, n).
+    """
+    n = J.shape[1]
+    return np.eye(n) - np.linalg.pinv(J, rcond=max(rcond, 1e-12)) @ J
+
+
+def joint_limit_repulsion(q: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                          zone: float = 0.15) -> np.ndarray:
+    """``z = -grad H`` of the joint-limit cost
+    ``H = sum_j w_j/2 [ (1 - d_lo/w_j)_+^2 + (1 - d_hi/w_j)_+^2 ]``, with ``d_lo = q - lower``,
+    ``d_hi = upper - q`` and ``w_j = zone * (upper_j - lower_j)``.
+
+    Zero in the middle of the range (no needless motion), rising linearly to 1 (towards the
+    inside) at a limit; 0 for joints without finite limits. Shapes: (n,) -> (n,), in [-1, 1].
+    """
+    finite = np.isfinite(lower) & np.isfinite(upper) & (upper > lower)
+    lo = np.where(finite, lower, -1.0)
+    hi = np.where(finite, upper, 1.0)
+    w = zone * (hi - lo)
+    push_up = np.clip(1.0 - (q - lo) / w, 0.0, 1.0)
+    push_down = np.clip(1.0 - (hi - q) / w, 0.0, 1.0)
+    return np.where(finite, push_up - push_down, 0.0)
+
+
+def control_velocity(J: np.ndarray, e: np.ndarray, gain: float, *, sigma0: float = 0.02,
+                     mu_max: float = 0.02, rcond: float = 0.0, q: np.ndarray | None = None,
+                     lower: np.ndarray | None = None, upper: np.ndarray | None = None,
+                     null_gain: float = 0.0, dt: float = 0.1, margin: float = 0.0,
+                     zone: float = 0.15) -> np.ndarray:
+    """``q_dot = -gain * J_f^#(E) + (I - J_f^+ J_f) null_gain * z(q)`` (rad/s) over the free joints.
+
+    Joint clamping: a joint whose next step ``q + q_dot dt`` would cross its limit (minus
+    ``margin``) in the direction it is driven is taken out (its column dropped, its speed
+    zero) and the rest re-solved, so that the other joints make up for it. Clipping it
+    afterwards instead would bend the step away from the direction that lowers the error, and
+    the arm would stall against the limit. ``z`` is :func:`joint_limit_repulsion`, acting in
+    the (estimated) null space, so redundant joints (n > rank J) keep away from their limits.
+
+    Shapes: J (m, n), e (m,), q/lower/upper (n,) -> (n,).
+    """
+    n = J.shape[1]
+    limits = q is not None and lower is not None and upper is not None
+    free = np.ones(n, dtype=bool)
+    qdot = np.zeros(n)
+    for _ in range(n):
+        Jf = J[:, free]
+        qdot = np.zeros(n)
+        qdot[free] = -gain * (dls_pinv(Jf, sigma0, mu_max, rcond) @ e)
+        if not limits:
+            break
+        assert q is not None and lower is not None and upper is not None
+        if null_gain > 0.0:
+            z = null_gain * joint_limit_repulsion(q, lower, upper, zone)[free]
+            qdot[free] += null_space_projector(Jf, max(rcond, 1e-6)) @ z
+        nxt = q + qdot * dt
+        blocked = free & (((nxt < lower + margin) & (qdot < 0)) | ((nxt > upper - margin) & (qdot > 0)))
+        if not blocked.any() or blocked.sum() == free.sum():
+            break
+        free &= ~blocked
+    return qdot
+
+
+def limit_velocity(qdot: np.ndarray, *, vmax: np.ndarray, dt: float, max_step: float,
+                   q: np.ndarray | None = None, lower: np.ndarray | None = None,
+                   upper: np.ndarray | None = None, margin: float = 0.0) -> np.ndarray:
+    """Scale ``qdot`` down as a whole so that ``|qdot_j| <= vmax_j`` and ``|qdot_j| dt <=
+    max_step``, then clip each joint so that ``q + qdot dt`` stays inside the limits (minus
+    ``margin``); a joint already outside may only move back in.
+
+    Scaling rather than clipping keeps the direction, which is what the error decrease
+    relies on. Shapes: (n,) -> (n,).
+    """
+    qdot = np.where(np.isfinite(qdot), qdot, 0.0)
+    peak = np.abs(qdot)
+    scale = 1.0
+    with np.errstate(divide="ignore"):
+        ratios = np.where(peak > 0, vmax / np.maximum(peak, 1e-300), np.inf)
+    scale = min(scale, float(np.min(ratios)) if ratios.size else 1.0)
+    top = float(np.max(peak)) if peak.size else 0.0
+    if top * dt > max_step > 0:
+        scale = min(scale, max_step / (top * dt))
+    qdot = qdot * scale
+    if q is not None and lower is not None and upper is not None and dt > 0:
+        lo = np.minimum((lower + margin - q) / dt, 0.0)
+        hi = np.maximum((upper - margin - q) / dt, 0.0)
+        qdot = np.clip(qdot, lo, hi)
+    return qdot
+
+
+# ---------------------------------------------------------------------------- controller
+
+
+@dataclass
+class UVSConfig:
+    """Parameters of :class:`UVSController` (errors normalised, angles in rad, times in s)."""
+
+    gain: float = 1.0  # lambda of q_dot = -lambda J^+ E, in 1/s
+    tolerance: float = 0.004  # on ||E||; 2 px at f = 500 px
+    converge_frames: int = 5
+    hysteresis: float = 2.0
+    probe_delta: float = 0.1  # rad
+    probe_max_scale: float = 4.0  # a rejected probe doubles d up to this factor
+    probe_retries: int = 2
+    probe_gain: float = 0.8  # fraction of the remaining distance commanded per period
+    probe_reach: float = 0.25  # a probe target counts as reached within this fraction of d
+    move_max_frames: int = 12
+    noise_frames: int = 3
+    noise_factor: float = 3.0
+    noise_floor: float = 1e-6
+    broyden_alpha: float = 1.0
+    broyden_min_step: float = 1e-3  # rad; smaller motions carry more noise than slope
+    cond_max: float = 5e4
+    max_rollbacks: int = 3
+    diverge_factor: float = 2.0  # a re-probe when |E| grew diverge_frames frames in a row
+    diverge_frames: int = 5  # to over diverge_factor times its best: J no longer fits
+    stall_frames: int = 40  # a re-probe when |E| fell less than stall_drop over this many frames
+    stall_drop: float = 0.1
+    max_explorations: int = 4
+    sigma0: float = 0.02
+    mu_max: float = 0.02
+    max_step: float = 0.1  # rad per control period, any joint
+    rcond: float = 0.01  # singular values under rcond * s_max are not part of the task
+    null_gain: float = 0.5  # rad/s of joint-limit avoidance at a limit
+    limit_zone: float = 0.15  # fraction of a joint's range, at each end, where avoidance acts
+    limit_margin: float = 0.02  # rad
+    period: float = 0.1  # control period assumed until the stamps say otherwise
+    max_velocity: float = 1.0  # rad/s, when the robot does not say
+
+
+class PeriodEstimator:
+    """The control period from observation stamps: median of the recent positive gaps.
+
+    Gaps over ``max_gap`` (a hold, a reset) are ignored so they do not slow the arm later.
+    """
+
+    def __init__(self, default: float, window: int = 9, max_gap: float = 1.0) -> None:
+        self.default = default
+        self.max_gap = max_gap
+        self._gaps: deque[float] = deque(maxlen=window)
+        self._last: float | None = None
+
+    def update(self, t: float) -> float:
+        if self._last is not None:
+            gap = t - self._last
+            if 0.0 < gap <= self.max_gap:
+                self._gaps.append(gap)
+        self._last = t
+        return self.value
+
+    @property
+    def value(self) -> float:
+        return float(np.median(self._gaps)) if self._gaps else self.default
+
+
+class ExplorationFailed(RuntimeError):
+    pass
+
+
+class UVSController:
+    """Exploration, Broyden and the control law as one observation-driven state machine.
+
+    Phases: IDLE (nothing seen yet), EXPLORE, SERVO, CONVERGED, FAULT. Holding (stale errors,
+    lost perception, e-stop) is the service's business: it simply does not call :meth:`step`
+    and commands zero; the last (q, E) pair stays a valid secant for when it resumes, since the
+    arm does not move while held.
+
+    Shapes: n controlled joints; errors (m,) fixed after the first observation.
+    """
+
+    def __init__(self, n_joints: int, config: UVSConfig | None = None,
+                 lower: np.ndarray | None = None, upper: np.ndarray | None = None,
+                 max_velocity: np.ndarray | None = None) -> None:
+        self.n = int(n_joints)
+        self.cfg = config or UVSConfig()
+        self.lower = _vec(lower, self.n, -np.inf)
+        self.upper = _vec(upper, self.n, np.inf)
+        self.vmax = _vec(max_velocity, self.n, self.cfg.max_velocity)
+        self.stats = {"probes": 0, "probes_rejected": 0, "rollbacks": 0, "explorations": 0,
+                      "broyden_updates": 0, "steps": 0}
+        self.reset()
+
+    # -- state
+    def reset(self) -> None:
+        """Forget everything (a new episode: the grasp or the plant may have changed)."""
+        self.phase = PHASE_IDLE
+        self.detail = ""
+        self.J: np.ndarray | None = None
+        self._J_good: np.ndarray | None = None
+        self.rank: int | None = None  # of the task, from the explored J
+        self.m: int | None = None
+        self.noise = 0.0
+        self.error_norm = math.nan
+        self._prev: Obs | None = None
+        self._explorer: Generator[np.ndarray, Obs, tuple[np.ndarray, Obs]] | None = None
+        self._period = PeriodEstimator(self.cfg.period)
+        self._under = 0
+        self._rollbacks = 0
+        self._best = math.inf
+        self._recent: deque[float] = deque(maxlen=self.cfg.stall_frames)
+        self._growing = 0
+        self._explorations = 0
+
+    @property
+    def condition(self) -> float:
+        """cond(J) over the task's rank (see :func:`condition_number`)."""
+        return condition_number(self.J, self.rank) if self.J is not None else math.nan
+
+    @property
+    def period(self) -> float:
+        return self._period.value
+
+    # -- the one entry point
+    def step(self, e: np.ndarray, q: np.ndarray, t: float | None = None) -> np.ndarray:
+        """One observation in, one velocity command (rad/s, (n,)) out."""
+        e = np.asarray(e, dtype=np.float64).reshape(-1)
+        q = np.asarray(q, dtype=np.float64).reshape(-1)
+        if q.shape[0] != self.n:
+            raise ValueError(f"expected {self.n} joint positions, got {q.shape[0]}")
+        if t is not None:
+            self._period.update(float(t))
+        self.stats["steps"] += 1
+        self.error_norm = float(np.linalg.norm(e))
+        if self.phase == PHASE_FAULT:
+            return np.zeros(self.n)
+        if self.m is not None and e.shape[0] != self.m:
+            self._prev = None
+            self.J = self._J_good = None
+            self.rank = None
+            self.phase = PHASE_IDLE
+            self.detail = f"error size changed {self.m} -> {e.shape[0]}"
+        self.m = e.shape[0]
+        if self.phase == PHASE_IDLE:
+            qdot = self._start_explore((e, q), self.detail or "initial Jacobian")
+        elif self.phase == PHASE_EXPLORE:
+            qdot = self._explore_step((e, q))
+        else:
+            qdot = self._servo_step(e, q)
+        return self._limit(qdot, q)
+
+    # -- exploration
+    def _start_explore(self, obs: Obs, why: str) -> np.ndarray:
+        if self._explorations >= self.cfg.max_explorations:
+            return self._fault(f"gave up after {self._explorations} explorations ({why})")
+        self._explorations += 1
+        self.stats["explorations"] += 1
+        self.phase = PHASE_EXPLORE
+        self.detail = why
+        self._explorer = self._explore(obs)
+        return next(self._explorer)
+
+    def _explore_step(self, obs: Obs) -> np.ndarray:
+        assert self._explorer is not None
+        try:
+            return self._explorer.send(obs)
+        except StopIteration as stop:
+            J, last = stop.value
+        except ExplorationFailed as exc:
+            return self._fault(str(exc))
+        self.J = J
+        self._J_good = J.copy()
+        self.rank = task_rank(J, self.cfg.rcond)
+        self._prev = None
+        self._rollbacks = 0
+        self._best = math.inf
+        self._recent.clear()
+        self._growing = 0
+        self._under = 0
+        self.phase = PHASE_SERVO
+        self.detail = (f"explored: rank {self.rank}, cond {self.condition:.3g}, "
+                       f"noise {self.noise:.2g}")
+        return self._servo_step(*last)
+
+    def _explore(self, obs: Obs) -> Generator[np.ndarray, Obs, tuple[np.ndarray, Obs]]:
+        cfg = self.cfg
+        e, q = obs
+        q0 = q.copy()
+        samples = [e]
+        for _ in range(max(cfg.noise_frames, 1) - 1):
+            e, q = yield np.zeros(self.n)
+            samples.append(e)
+        obs = (e, q)
+        sigma = float(np.linalg.norm(np.std(np.stack(samples), axis=0))) if len(samples) > 1 else 0.0
+        self.noise = max(sigma, cfg.noise_floor)
+        threshold = cfg.noise_factor * math.sqrt(2.0) * self.noise
+        J = np.zeros((e.shape[0], self.n))
+        useful = 0
+        for j in range(self.n):
+            delta = cfg.probe_delta
+            for _ in range(cfg.probe_retries + 1):
+                self.stats["probes"] += 1
+                lo = max(q0[j] - delta, self.lower[j] + cfg.limit_margin)
+                hi = min(q0[j] + delta, self.upper[j] - cfg.limit_margin)
+                target = q0.copy()
+                target[j] = hi
+                obs = yield from self._move_to(target, obs, delta)
+                e_plus, q_plus = obs
+                target[j] = lo
+                obs = yield from self._move_to(target, obs, delta)
+                e_minus, q_minus = obs
+                dq = q_plus - q_minus
+                span = float(dq[j])
+                # joints probed earlier may not sit exactly at q0 (reach tolerance): take their
+                # share out with the columns already known; unprobed joints have not moved
+                dq[j] = 0.0
+                de = e_plus - e_minus - J @ dq
+                if abs(span) >= 0.25 * delta and float(np.linalg.norm(de)) > threshold:
+                    J[:, j] = de / span
+                    useful += 1
+                    break
+                self.stats["probes_rejected"] += 1
+                delta = min(2.0 * delta, cfg.probe_delta * cfg.probe_max_scale)
+            obs = yield from self._move_to(q0, obs, cfg.probe_delta)
+        if useful == 0:
+            raise ExplorationFailed("no joint changes the error above the noise level")
+        return J, obs
+
+    def _move_to(self, target: np.ndarray, obs: Obs,
+                 delta: float) -> Generator[np.ndarray, Obs, Obs]:
+        """Drive all controlled joints to ``target``; returns the first observation there."""
+        reach = max(self.cfg.probe_reach * delta, 1e-3)
+        for _ in range(self.cfg.move_max_frames):
+            gap = target - obs[1]
+            if float(np.max(np.abs(gap))) <= reach:
+                return obs
+            obs = yield self.cfg.probe_gain * gap / self.period
+        return obs
+
+    # -- servoing
+    def _servo_step(self, e: np.ndarray, q: np.ndarray) -> np.ndarray:
+        cfg = self.cfg
+        assert self.J is not None and self._J_good is not None
+        if self._prev is not None:
+            dq = q - self._prev[1]
+            de = e - self._prev[0]
+            if float(np.linalg.norm(dq)) > cfg.broyden_min_step:
+                J_new = broyden_update(self.J, dq, de, cfg.broyden_alpha)
+                c_new = condition_number(J_new, self.rank)
+                if c_new > cfg.cond_max and c_new > condition_number(self._J_good, self.rank):
+                    self.stats["rollbacks"] += 1
+                    self._rollbacks += 1
+                    self.J = self._J_good.copy()
+                    if self._rollbacks > cfg.max_rollbacks:
+                        return self._start_explore((e, q), f"re-probe: cond {c_new:.3g}")
+                else:
+                    self.stats["broyden_updates"] += 1
+                    self.J = J_new
+                    self._J_good = J_new.copy()
+                    self._rollbacks = 0
+        self._prev = (e, q)
+
+        norm = self.error_norm
+        self._best = min(self._best, norm)
+        last = self._recent[-1] if self._recent else math.inf
+        self._growing = self._growing + 1 if norm > last else 0
+        stalled = len(self._recent) == self._recent.maxlen and norm > (1.0 - cfg.stall_drop) * self._recent[0]
+        self._recent.append(norm)
+        if norm > cfg.tolerance:
+            if self._growing >= cfg.diverge_frames and norm > cfg.diverge_factor * self._best:
+                return self._start_explore((e, q), f"re-probe: error grew to {norm:.3g}")
+            if stalled:
+                return self._start_explore((e, q), f"re-probe: stalled at {norm:.3g}")
+
+        self._under = self._under + 1 if norm < cfg.tolerance else 0
+        if self.phase != PHASE_CONVERGED and self._under >= cfg.converge_frames:
+            self.phase = PHASE_CONVERGED
+            self.detail = f"|E| < {cfg.tolerance:g} for {self._under} frames"
+        elif self.phase == PHASE_CONVERGED and norm > cfg.hysteresis * cfg.tolerance:
+            self.phase = PHASE_SERVO
+            self.detail = f"left tolerance: |E| {norm:.3g}"
+        elif self.phase not in (PHASE_SERVO, PHASE_CONVERGED):
+            self.phase = PHASE_SERVO
+        return control_velocity(self.J, e, cfg.gain, sigma0=cfg.sigma0, mu_max=cfg.mu_max,
+                                rcond=cfg.rcond, q=q, lower=self.lower, upper=self.upper,
+                                null_gain=cfg.null_gain, dt=self.period,
+                                margin=cfg.limit_margin, zone=cfg.limit_zone)
+
+    def _fault(self, why: str) -> np.ndarray:
+        self.phase = PHASE_FAULT
+        self.detail = why
+        self._explorer = None
+        return np.zeros(self.n)
+
+    def _limit(self, qdot: np.ndarray, q: np.ndarray) -> np.ndarray:
+        return limit_velocity(qdot, vmax=self.vmax, dt=self.period, max_step=self.cfg.max_step,
+                              q=q, lower=self.lower, upper=self.upper,
+                              margin=self.cfg.limit_margin)
+
+
+def _vec(v: np.ndarray | None, n: int, fill: float) -> np.ndarray:
+    if v is None:
+        return np.full(n, fill, dtype=np.float64)
+    out = np.asarray(v, dtype=np.float64).reshape(-1)
+    if out.shape[0] != n:
+        raise ValueError(f"expected {n} values, got {out.shape[0]}")
+    return out

@@ -1,0 +1,106 @@
+"""The controller service between real processes: router, fake plant (tests/.../fake_plant.py)
+and ``covgs controller``. No fixed sleeps: every wait is on an observed event."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from covgs_shared.messages import EmergencyStop
+from uvs_testlib import start_controller, start_plant
+
+from tests.conftest import covgs_cmd, wait_until
+
+
+@pytest.mark.parametrize("kind", ["linear", "nonlinear"])
+def test_lockstep_converges_with_one_command_per_frame(router, procs, watch, tmp_path, kind):
+    start_plant(procs, router, tmp_path, "--clock", "lockstep", "--map", kind, "--source", "oracle")
+    start_controller(procs, router, tmp_path, watch, "--errors", "oracle")
+    start = watch.plant_stats()
+    assert start["frames"] == 0 and start["error_norm"] > 0.1
+    watch.ctl("kick")  # the plant's first frame; from then on each command earns one frame
+    wait_until(lambda: watch.phase() == "CONVERGED", timeout=40, what=f"CONVERGED ({procs.log('controller')[-800:]})")
+    phases = {s.phase for s in watch.states}
+    assert {"EXPLORE", "SERVO", "CONVERGED"} <= phases
+    st = watch.plant_stats()
+    assert st["doubles"] == 0, st
+    # every frame but possibly the newest one has been answered by exactly one command
+    assert st["frames"] - 1 <= st["commands"] <= st["frames"], st
+    assert st["error_norm"] < 0.004 * 1.5
+    assert st["frames"] < 300
+    s = watch.last_state()
+    assert s is not None and np.isfinite(s.condition) and s.condition >= 1.0
+
+
+def test_deadline_hold_zeroes_and_resumes(router, procs, watch, tmp_path):
+    start_plant(procs, router, tmp_path, "--clock", "realtime", "--rate", "20", "--source", "perception")
+    start_controller(procs, router, tmp_path, watch, "--errors", "perception", "--deadline", "0.3")
+    wait_until(lambda: watch.phase() == "EXPLORE" and _moving(watch), timeout=20, what="moving in EXPLORE")
+    watch.ctl("pause")
+    t0 = time.monotonic()
+    wait_until(lambda: watch.phase() == "HOLD", timeout=5, what="HOLD after the errors stop")
+    held_after = time.monotonic() - t0
+    state = watch.last_state()
+    assert state is not None and "deadline" in state.detail
+    assert 0.25 <= held_after < 2.0, held_after
+    last = watch.last_command()
+    assert last is not None and not np.any(last.velocities), "HOLD must command zero"
+    wait_until(lambda: not watch.plant_stats()["moving"], timeout=3, what="the plant at rest")
+    n = watch.n_commands()
+    watch.ctl("resume")
+    wait_until(lambda: watch.phase() in ("EXPLORE", "SERVO", "CONVERGED"), timeout=5, what="resume")
+    wait_until(lambda: watch.n_commands() > n + 3, timeout=5, what="commands after resuming")
+
+
+def test_liveliness_loss_holds_before_any_deadline(router, procs, watch, tmp_path):
+    start_plant(procs, router, tmp_path, "--clock", "realtime", "--rate", "20", "--source", "perception")
+    start_controller(procs, router, tmp_path, watch, "--errors", "perception", "--deadline", "30")
+    wait_until(lambda: watch.phase() in ("EXPLORE", "SERVO") and _moving(watch), timeout=20, what="moving")
+    watch.ctl("drop_token")  # errors keep flowing: only the token says perception is gone
+    t0 = time.monotonic()
+    wait_until(lambda: watch.phase() == "HOLD", timeout=5, what="HOLD on token loss")
+    assert time.monotonic() - t0 < 3.0
+    state = watch.last_state()
+    assert state is not None and "liveliness" in state.detail
+    wait_until(lambda: not np.any(watch.last_command().velocities), timeout=2, what="zero command")
+    wait_until(lambda: not watch.plant_stats()["moving"], timeout=3, what="the plant at rest")
+    # still held while errors arrive without a token
+    n = watch.n_commands()
+    wait_until(lambda: watch.n_commands() > n + 5, timeout=5, what="commands answering errors")
+    with watch.lock:
+        assert all(not np.any(c.velocities) for c in watch.commands[n:])
+    watch.ctl("raise_token")
+    wait_until(lambda: watch.phase() in ("EXPLORE", "SERVO", "CONVERGED"), timeout=5, what="resume")
+
+
+def test_estop_latches_until_cleared(router, procs, watch, tmp_path):
+    start_plant(procs, router, tmp_path, "--clock", "realtime", "--rate", "20", "--source", "oracle")
+    start_controller(procs, router, tmp_path, watch, "--errors", "oracle")
+    wait_until(lambda: watch.phase() in ("EXPLORE", "SERVO") and _moving(watch), timeout=20, what="moving")
+    watch.session.put(watch.keys.estop, EmergencyStop(engaged=True, reason="test").encode())
+    wait_until(lambda: watch.phase() == "HOLD", timeout=5, what="HOLD on e-stop")
+    assert "estop" in watch.last_state().detail
+    n = watch.n_commands()
+    wait_until(lambda: watch.n_commands() > n + 10, timeout=5, what="ten more fresh errors")
+    with watch.lock:
+        assert all(not np.any(c.velocities) for c in watch.commands[n:]), "e-stop must latch"
+        assert watch.states[-1].phase == "HOLD"
+    watch.session.put(watch.keys.estop, EmergencyStop(engaged=False).encode())
+    wait_until(lambda: watch.phase() in ("EXPLORE", "SERVO", "CONVERGED"), timeout=5, what="resume")
+    wait_until(lambda: _moving(watch), timeout=5, what="moving again")
+
+
+def test_cli_help_lists_the_flags():
+    import subprocess
+
+    out = subprocess.run(covgs_cmd("controller", "--help"), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0
+    for flag in ("--errors", "--gain", "--tolerance", "--deadline", "--ttl", "--joints",
+                 "--probe-delta", "--broyden-alpha", "--connect"):
+        assert flag in out.stdout
+
+
+def _moving(watch) -> bool:
+    last = watch.last_command()
+    return last is not None and bool(np.any(last.velocities))

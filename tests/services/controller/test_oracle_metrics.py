@@ -1,0 +1,139 @@
+"""The oracle error source, error scaling and trial metrics (pure), and the oracle on the bus."""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+
+import numpy as np
+import pytest
+from covgs_controller.metrics import trial_errors
+from covgs_controller.oracle import oracle_error
+from covgs_controller.scaling import ErrorScaling, parse_scales
+from covgs_shared.bus import open_session
+from covgs_shared.geometry import project
+from covgs_shared.messages import ConstraintBlock, GeometricError, Truth
+from covgs_shared.task import load_task
+from covgs_shared.wire import decode_as
+
+from tests.conftest import wait_until
+
+K = np.array([[560.0, 0.0, 320.0], [0.0, 560.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def look_at(eye, target) -> np.ndarray:
+    """T_world_cam of an OpenCV camera at ``eye`` looking at ``target`` (world z up)."""
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+CAMS = {"left": look_at([1.05, 0.62, 0.62], [0.5, 0.0, 0.12]),
+        "right": look_at([1.05, -0.62, 0.62], [0.5, 0.0, 0.12])}
+
+
+def make_truth(face, head_dir, frame_id: int = 7) -> Truth:
+    """Nail top at (0.6, 0, 0.095), nail axis up; the hammer's face and head axis as given."""
+    face = np.asarray(face, float)
+    head_dir = np.asarray(head_dir, float) / np.linalg.norm(head_dir)
+    world = {
+        "hammer.face_center": face,
+        "hammer.head_axis.from": face - 0.095 * head_dir,
+        "hammer.head_axis.to": face,
+        "nail.top": np.array([0.6, 0.0, 0.095]),
+        "nail.axis.from": np.array([0.6, 0.0, 0.05]),
+        "nail.axis.to": np.array([0.6, 0.0, 0.095]),
+    }
+    names = list(world)
+    pts = np.stack([world[n] for n in names])
+    px = {c: dict(zip(names, project(K, T, pts), strict=True)) for c, T in CAMS.items()}
+    return Truth(points_world=world, points_px=px, radii={"hammer.face_center": 0.016},
+                 hammer="A", frame_id=frame_id, stamp=3.5)
+
+
+def test_oracle_error_is_zero_on_target_and_stacks_pp_and_ll_per_camera():
+    task = load_task("hammering")
+    on = oracle_error(task, make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0]))
+    assert on.source == "oracle" and on.image_seq == 7 and on.image_stamp == 3.5
+    assert [(b.camera, b.kind) for b in on.blocks] == [
+        ("left", "point_to_point"), ("left", "line_to_line"),
+        ("right", "point_to_point"), ("right", "line_to_line")]
+    assert on.error.shape == (6,)
+    np.testing.assert_allclose(on.error, 0.0, atol=1e-9)
+    off = oracle_error(task, make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0]))
+    assert np.all(np.abs(off.error[[0, 1, 3, 4]]) > 1.0)  # pixels
+    assert 0.01 < abs(off.error[2]) < 1.0 and 0.01 < abs(off.error[5]) < 1.0  # sines
+    noisy = oracle_error(task, make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0]), noise_px=1.0,
+                         rng=np.random.default_rng(0))
+    assert 0.05 < np.max(np.abs(noisy.error)) < 10.0
+    one = oracle_error(task, make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0]), cameras=["right"])
+    assert one.error.shape == (3,)
+
+
+def test_scaling_divides_pixels_by_the_focal_length_and_keeps_sines():
+    msg = GeometricError(task="t", error=np.zeros(3), image_seq=0, blocks=[
+        ConstraintBlock(name="point_to_point", kind="point_to_point", camera="left",
+                        error=np.array([56.0, -28.0]), pixels=np.zeros((2, 2)), scores=np.ones(1)),
+        ConstraintBlock(name="line_to_line", kind="line_to_line", camera="left",
+                        error=np.array([0.1]), pixels=np.zeros((4, 2)), scores=np.ones(1)),
+        ConstraintBlock(name="point_to_point", kind="point_to_point", camera="other",
+                        error=np.array([10.0, 0.0]), pixels=np.zeros((2, 2)), scores=np.ones(1)),
+    ])
+    s = ErrorScaling(focal={"left": ErrorScaling.focal_from_K(K)}, default_focal=100.0)
+    np.testing.assert_allclose(s.normalise(msg), [0.1, -0.05, 0.1, 0.1, 0.0])
+    over = ErrorScaling(focal={"left": 560.0}, overrides=parse_scales("point_to_point=28, parallel=0.5"))
+    np.testing.assert_allclose(over.normalise(msg), [2.0, -1.0, 0.2, 10 / 28, 0.0])
+    with pytest.raises(ValueError):
+        parse_scales("pixels=3")
+    with pytest.raises(ValueError):
+        parse_scales("parallel=0")
+
+
+def test_trial_errors_distance_and_unoriented_angle():
+    on = trial_errors(make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0]))
+    assert on.distance_m == pytest.approx(0.0) and on.angle_deg == pytest.approx(0.0, abs=1e-6)
+    assert on.strike_angle_deg == pytest.approx(0.0, abs=1e-6) and on.success()
+    tilted = trial_errors(make_truth([0.6, 0.0, 0.105], [math.sin(math.radians(12)), 0.0,
+                                                          -math.cos(math.radians(12))]))
+    assert tilted.distance_m == pytest.approx(0.01)
+    assert tilted.angle_deg == pytest.approx(12.0)
+    assert not tilted.success() and tilted.success(max_angle_deg=15.0)
+    far = trial_errors(make_truth([0.6, 0.02, 0.095], [0.0, 0.0, -1.0]))
+    assert far.radius_m == 0.016 and not far.success()
+    upside_down = trial_errors(make_truth([0.6, 0.0, 0.095], [0.0, 0.0, 1.0]))
+    assert upside_down.success() and upside_down.strike_angle_deg == pytest.approx(180.0)
+
+
+def test_oracle_service_answers_truth_with_errors_and_holds_its_token(router, procs, watch, tmp_path):
+    args = router.args()
+    procs.start("oracle", [sys.executable, "-m", "covgs_controller.oracle", *args.to_argv()],
+                tmp_path, env=router.env())
+    wait_until(lambda: watch.alive("oracle"), timeout=30, what=f"oracle token ({procs.log('oracle')})")
+    got: list[GeometricError] = []
+    ev = threading.Event()
+    session = open_session(args)
+    keys = args.keys()
+
+    def on(sample) -> None:
+        got.append(decode_as(GeometricError, sample.payload.to_bytes()))
+        ev.set()
+
+    sub = session.declare_subscriber(keys.oracle_error, on)
+    try:
+        truth = make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=41)
+        wait_until(lambda: (session.put(keys.sim_truth, truth.encode()), ev.wait(0.2))[1], timeout=10,
+                   what="an oracle error")
+        msg = got[0]
+        assert msg.image_seq == 41 and msg.source == "oracle" and msg.task == "hammering"
+        np.testing.assert_allclose(msg.error, oracle_error(load_task("hammering"), truth).error)
+    finally:
+        sub.undeclare()
+        session.close()

@@ -1,0 +1,299 @@
+"""The UVS maths without a bus: Jacobian estimation, Broyden, the control law and the phases."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from covgs_controller.uvs import (
+    PeriodEstimator,
+    UVSConfig,
+    UVSController,
+    broyden_update,
+    condition_number,
+    control_velocity,
+    dls_pinv,
+    joint_limit_repulsion,
+    limit_velocity,
+    null_space_projector,
+    numerical_jacobian,
+    task_rank,
+)
+
+
+def smooth_map(q: np.ndarray) -> np.ndarray:
+    """A smooth nonlinear R^4 -> R^3 map with a known Jacobian."""
+    return np.array([
+        math.sin(q[0]) + 0.5 * math.sin(q[0] + q[1]),
+        math.cos(q[0]) * q[2] + q[3] ** 2,
+        math.exp(0.3 * q[1]) - q[2] * q[3],
+    ])
+
+
+def smooth_jacobian(q: np.ndarray) -> np.ndarray:
+    c01 = 0.5 * math.cos(q[0] + q[1])
+    return np.array([
+        [math.cos(q[0]) + c01, c01, 0.0, 0.0],
+        [-math.sin(q[0]) * q[2], 0.0, math.cos(q[0]), 2 * q[3]],
+        [0.0, 0.3 * math.exp(0.3 * q[1]), -q[3], -q[2]],
+    ])
+
+
+def run(ctrl: UVSController, f, q: np.ndarray, dt: float = 0.1, frames: int = 800,
+        noise: float = 0.0, rng: np.random.Generator | None = None, stop_on=("CONVERGED",)):
+    """Close the loop on a kinematic plant: q <- q + q_dot dt. Returns (q, frames used)."""
+    rng = rng or np.random.default_rng(0)
+    for k in range(frames):
+        e = f(q) + (rng.normal(0.0, noise, f(q).shape) if noise else 0.0)
+        qdot = ctrl.step(e, q, k * dt)
+        if ctrl.phase in stop_on:
+            return q, k
+        q = q + qdot * dt
+    return q, frames
+
+
+def test_numerical_jacobian_matches_the_analytic_one():
+    q = np.array([0.3, -0.4, 0.8, 0.5])
+    J = numerical_jacobian(smooth_map, q, 1e-5)
+    assert J.shape == (3, 4)
+    np.testing.assert_allclose(J, smooth_jacobian(q), atol=1e-8)
+
+
+def test_exploration_estimates_the_jacobian_by_central_differences():
+    q0 = np.array([0.3, -0.4, 0.8, 0.5])
+    ctrl = UVSController(4, UVSConfig(probe_delta=0.05))
+    q = q0.copy()
+    for k in range(200):
+        qdot = ctrl.step(smooth_map(q), q, k * 0.1)
+        if ctrl.phase != "EXPLORE":
+            break
+        q = q + qdot * 0.1
+    assert ctrl.phase == "SERVO" and ctrl.J is not None
+    assert ctrl.stats["probes"] == 4 and ctrl.stats["probes_rejected"] == 0
+    # the probes are central differences of +-0.05 rad: O(d^2) from the true Jacobian
+    J_true = smooth_jacobian(q0)
+    assert np.max(np.abs(ctrl.J - J_true)) < 0.02, (ctrl.J, J_true)
+    J_num = numerical_jacobian(smooth_map, q0, 1e-5)
+    assert np.max(np.abs(ctrl.J - J_num)) < 0.02
+    assert np.allclose(q, q0, atol=0.03), "exploration returns to where it started"
+
+
+def explore(ctrl: UVSController, A: np.ndarray, noise: float, seed: int = 3) -> None:
+    rng = np.random.default_rng(seed)
+    q = np.zeros(A.shape[1])
+    for k in range(400):
+        qdot = ctrl.step(A @ q + rng.normal(0.0, noise, A.shape[0]), q, k * 0.1)
+        if ctrl.phase != "EXPLORE":
+            return
+        q = q + qdot * 0.1
+
+
+def test_a_probe_lost_in_the_noise_is_repeated_with_a_larger_motion():
+    # joint 1 moves the error by 0.05 per rad: a +-0.1 rad probe is within the noise
+    A = np.array([[1.0, 0.05, 0.0], [0.0, 0.05, 1.0]])
+    noise = 0.005
+    ctrl = UVSController(3, UVSConfig(probe_delta=0.1, noise_frames=8, probe_retries=4,
+                                      probe_max_scale=16.0))
+    explore(ctrl, A, noise)
+    assert ctrl.phase == "SERVO"
+    assert ctrl.stats["probes_rejected"] >= 1
+    assert ctrl.stats["probes"] == 3 + ctrl.stats["probes_rejected"]  # every joint got through
+    assert 0.3 * noise < ctrl.noise < 3 * noise * math.sqrt(2)
+    assert ctrl.J is not None
+    np.testing.assert_allclose(ctrl.J[:, 1], A[:, 1], atol=0.025)
+    np.testing.assert_allclose(ctrl.J, A, atol=0.12)
+
+
+def test_a_joint_that_never_rises_above_the_noise_keeps_a_zero_column():
+    A = np.array([[1.0, 0.004, 0.0], [0.0, 0.004, 1.0]])
+    ctrl = UVSController(3, UVSConfig(probe_delta=0.1, noise_frames=8, probe_retries=2))
+    explore(ctrl, A, 0.01)
+    assert ctrl.phase == "SERVO"
+    assert ctrl.stats["probes_rejected"] == 3  # 1 + 2 retries of joint 1
+    assert ctrl.J is not None
+    np.testing.assert_array_equal(ctrl.J[:, 1], 0.0)
+    np.testing.assert_allclose(ctrl.J[:, [0, 2]], A[:, [0, 2]], atol=0.2)
+
+
+def test_exploration_fails_when_no_joint_moves_the_error():
+    ctrl = UVSController(2, UVSConfig(probe_retries=1))
+    _, _ = run(ctrl, lambda q: np.array([0.3, 0.2]), np.zeros(2), stop_on=("FAULT",), frames=200)
+    assert ctrl.phase == "FAULT" and "noise" in ctrl.detail
+    assert not np.any(ctrl.step(np.array([0.3, 0.2]), np.zeros(2), 100.0)), "FAULT commands zero"
+
+
+def test_broyden_update_satisfies_the_secant_condition():
+    rng = np.random.default_rng(1)
+    J = rng.normal(size=(3, 5))
+    dq, de = rng.normal(size=5), rng.normal(size=3)
+    J1 = broyden_update(J, dq, de, alpha=1.0)
+    np.testing.assert_allclose(J1 @ dq, de, atol=1e-12)
+    # only the dq direction changes
+    w = rng.normal(size=5)
+    w -= (w @ dq) / (dq @ dq) * dq
+    np.testing.assert_allclose(J1 @ w, J @ w, atol=1e-12)
+    half = broyden_update(J, dq, de, alpha=0.5)
+    np.testing.assert_allclose(half @ dq, 0.5 * (J @ dq + de), atol=1e-12)
+    np.testing.assert_array_equal(broyden_update(J, np.zeros(5), de), J)
+
+
+def test_broyden_converges_on_a_linear_plant():
+    rng = np.random.default_rng(2)
+    A = rng.normal(0.0, 0.5, (6, 7))
+    q_star = rng.uniform(-0.3, 0.3, 7)
+    ctrl = UVSController(7, UVSConfig())
+    q, k = run(ctrl, lambda q: A @ (q - q_star), q_star + rng.uniform(-0.3, 0.3, 7))
+    assert ctrl.phase == "CONVERGED", ctrl.detail
+    assert np.linalg.norm(A @ (q - q_star)) < UVSConfig().tolerance
+    assert ctrl.stats["explorations"] == 1 and ctrl.stats["broyden_updates"] > 10
+    assert k < 200
+
+
+def test_broyden_converges_on_a_nonlinear_plant_far_from_the_probe_point():
+    q_goal = np.array([0.9, -0.6, 0.4, 0.2])
+
+    def f(q: np.ndarray) -> np.ndarray:
+        return smooth_map(q) - smooth_map(q_goal)
+
+    q0 = np.array([0.2, 0.1, 0.9, 0.6])
+    ctrl = UVSController(4, UVSConfig(tolerance=1e-3))
+    q, _ = run(ctrl, f, q0)
+    assert ctrl.phase == "CONVERGED", ctrl.detail
+    assert np.linalg.norm(f(q)) < 1e-3
+    # far from where it was probed: the Jacobian had to be tracked by Broyden
+    assert np.max(np.abs(smooth_jacobian(q) - smooth_jacobian(q0))) > 0.1
+    assert ctrl.stats["broyden_updates"] > 5
+
+
+def test_broyden_alpha_below_one_still_converges():
+    rng = np.random.default_rng(5)
+    A = rng.normal(0.0, 0.5, (3, 7))
+    ctrl = UVSController(7, UVSConfig(broyden_alpha=0.3))
+    q, _ = run(ctrl, lambda q: A @ q - np.array([0.1, -0.2, 0.05]), np.zeros(7))
+    assert ctrl.phase == "CONVERGED"
+
+
+def test_converged_needs_several_frames_and_has_hysteresis():
+    cfg = UVSConfig(converge_frames=4, tolerance=0.01)
+    ctrl = UVSController(2, cfg)
+    f = lambda q: np.array([q[0] - 0.05, q[1] + 0.02])  # noqa: E731
+    q, _ = run(ctrl, f, np.zeros(2))
+    assert ctrl.phase == "CONVERGED"
+    # an error just over tolerance is not enough to leave CONVERGED; over hysteresis is
+    ctrl.step(np.array([0.015, 0.0]), q, 1000.0)
+    assert ctrl.phase == "CONVERGED"
+    ctrl.step(np.array([0.05, 0.0]), q, 1000.1)
+    assert ctrl.phase == "SERVO"
+
+
+def test_ill_conditioned_update_is_rolled_back_then_reprobed():
+    cfg = UVSConfig(cond_max=50.0, max_rollbacks=2)
+    ctrl = UVSController(2, cfg)
+    A = np.eye(2)
+    q, _ = run(ctrl, lambda q: A @ q - 0.5, np.zeros(2), stop_on=("SERVO",))
+    J_good = ctrl.J.copy()
+    e = A @ q - 0.5
+    ctrl.step(e, q, 100.0)
+    for i in range(3):
+        # joint 1 moved but the error did not: the secant update zeroes its column (singular J)
+        q = q + np.array([0.0, 0.05])
+        ctrl.step(e, q, 100.1 + 0.1 * i)
+        if ctrl.phase == "EXPLORE":
+            break
+        np.testing.assert_array_equal(ctrl.J, J_good)
+    assert ctrl.stats["rollbacks"] == 3
+    assert ctrl.phase == "EXPLORE" and "cond" in ctrl.detail
+
+
+def test_dls_is_the_pseudo_inverse_away_from_singularities_and_bounded_near_them():
+    rng = np.random.default_rng(4)
+    J = rng.normal(size=(3, 5))
+    np.testing.assert_allclose(dls_pinv(J, sigma0=1e-3, mu_max=0.1), np.linalg.pinv(J), atol=1e-10)
+    J_sing = np.array([[1.0, 0.0], [0.0, 1e-6]])
+    plain = np.linalg.pinv(J_sing) @ np.array([0.0, 1.0])
+    damped = dls_pinv(J_sing, sigma0=0.05, mu_max=0.05) @ np.array([0.0, 1.0])
+    assert np.linalg.norm(plain) > 1e5 and np.linalg.norm(damped) < 1e-2
+    # rcond drops directions the task does not have at all
+    cut = dls_pinv(np.array([[1.0, 0.0], [0.0, 1e-3]]), sigma0=1e-4, rcond=0.01)
+    np.testing.assert_allclose(cut, [[1.0, 0.0], [0.0, 0.0]])
+    assert condition_number(np.diag([2.0, 0.5])) == pytest.approx(4.0)
+    assert condition_number(np.array([[1.0, 1.0], [1.0, 1.0]])) == math.inf
+
+
+def test_condition_over_the_task_rank_ignores_dimensions_the_task_lacks():
+    # three error components that only span two dimensions (like stereo pixels of one point)
+    J = np.array([[1.0, 0.0, 0.0], [0.0, 0.5, 0.0], [1.0, 0.5, 1e-9]])
+    assert task_rank(J, rcond=0.01) == 2
+    assert condition_number(J) > 1e8
+    assert condition_number(J, rank=2) < 10
+    ctrl = UVSController(3)
+    f = lambda q: np.array([q[0] - 0.2, 0.5 * q[1], q[0] - 0.2 + 0.5 * q[1]])  # noqa: E731
+    run(ctrl, f, np.zeros(3))
+    assert ctrl.phase == "CONVERGED" and ctrl.rank == 2 and ctrl.condition < 10
+
+
+def test_velocity_limits_scale_the_whole_step_and_keep_its_direction():
+    qdot = np.array([3.0, -1.0, 0.5])
+    out = limit_velocity(qdot, vmax=np.array([1.0, 1.0, 1.0]), dt=0.1, max_step=1.0)
+    np.testing.assert_allclose(out, qdot / 3.0)
+    out = limit_velocity(qdot, vmax=np.full(3, 10.0), dt=0.1, max_step=0.05)
+    assert np.max(np.abs(out)) * 0.1 == pytest.approx(0.05)
+    np.testing.assert_allclose(out / np.linalg.norm(out), qdot / np.linalg.norm(qdot))
+    # no step leaves the limits; a joint outside may only come back
+    out = limit_velocity(np.array([1.0, -1.0]), vmax=np.full(2, 5.0), dt=0.1, max_step=1.0,
+                         q=np.array([0.95, -1.2]), lower=np.full(2, -1.0), upper=np.full(2, 1.0))
+    assert 0.95 + out[0] * 0.1 <= 1.0 + 1e-12 and out[1] == 0.0
+    assert not np.any(limit_velocity(np.array([np.nan, 1.0]), vmax=np.ones(2), dt=0.1, max_step=1.0)[:1])
+
+
+def test_null_space_motion_leaves_the_error_alone_and_moves_away_from_limits():
+    J = np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # joints 0 and 1 are redundant
+    N = null_space_projector(J)
+    np.testing.assert_allclose(J @ N, 0.0, atol=1e-12)
+    lower, upper = np.full(3, -1.0), np.full(3, 1.0)
+    q = np.array([0.95, -0.95, 0.0])
+    z = joint_limit_repulsion(q, lower, upper)
+    assert z[0] < 0 < z[1] and z[2] == 0.0
+    qdot = control_velocity(J, np.zeros(2), gain=1.0, q=q, lower=lower, upper=upper, null_gain=0.5)
+    assert qdot[0] < 0 < qdot[1], "the redundant pair slides away from both limits"
+    np.testing.assert_allclose(J @ qdot, 0.0, atol=1e-12)
+
+
+def test_joint_clamping_lets_the_other_joints_take_over():
+    J = np.array([[1.0, 0.5]])
+    lower, upper = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    q = np.array([0.999, 0.0])  # joint 0 at its upper limit, the error asks for +q0
+    qdot = control_velocity(J, np.array([-0.2]), gain=1.0, q=q, lower=lower, upper=upper,
+                            dt=0.1, margin=0.0)
+    assert qdot[0] == 0.0 and qdot[1] > 0
+    np.testing.assert_allclose(J @ qdot, 0.2)
+
+
+def test_redundant_plant_keeps_off_its_joint_limits_while_converging():
+    rng = np.random.default_rng(6)
+    A = rng.normal(0.0, 0.5, (3, 7))
+    lower, upper = np.full(7, -1.0), np.full(7, 1.0)
+    q0 = np.array([0.93, 0.0, -0.93, 0.0, 0.0, 0.0, 0.0])
+    b = A @ np.full(7, 0.1)
+    ctrl = UVSController(7, UVSConfig(null_gain=1.0), lower=lower, upper=upper)
+    q, _ = run(ctrl, lambda q: A @ q - b, q0)
+    assert ctrl.phase == "CONVERGED"
+    assert np.all(q <= upper) and np.all(q >= lower)
+    # both started in the avoidance zone (15% of the range at each end); both left it
+    assert abs(q[0]) < 0.9 and abs(q[2]) < 0.9, q
+
+
+def test_period_estimate_follows_the_stamps_and_ignores_gaps():
+    est = PeriodEstimator(default=0.5)
+    assert est.value == 0.5
+    for t in [0.0, 0.1, 0.2, 0.3, 5.0, 5.1, 5.2]:
+        est.update(t)
+    assert est.value == pytest.approx(0.1)
+
+
+def test_error_size_change_restarts_exploration():
+    ctrl = UVSController(2)
+    run(ctrl, lambda q: q - 0.1, np.zeros(2), stop_on=("SERVO",))
+    ctrl.step(np.zeros(3), np.zeros(2), 50.0)
+    assert ctrl.phase == "EXPLORE" and "size" in ctrl.detail
