@@ -2,7 +2,7 @@
 # must agree: the `errors` service below (the oracle, from the sim's ground truth; or learned
 # perception: `module: covgs_perception`, `args: [--model, M]`, `alive_as: perception`) and
 # the controller's `--errors oracle|perception`.
-#   covgs up services/controller/compose/uvs.yaml
+#   covgs up compose/uvs.yaml
 root: covgs
 zenoh:
   connect: [tcp/127.0.0.1:7447]
