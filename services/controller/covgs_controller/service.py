@@ -8,7 +8,8 @@ robot are driven by the same code. The one timer, the watchdog, only ever stops 
 Safety, in order of precedence:
 - e-stop (``cmd/estop``, latching until a message with ``engaged=False``): zero, HOLD;
 - the error source's liveliness token gone (``covgs/alive/<perception|oracle>/*``): zero, HOLD;
-- no fresh error for ``deadline`` seconds (or one that arrives older than that): zero, HOLD;
+- no fresh error for ``deadline`` seconds (or one that arrives older than that, except on a
+  lockstep plant, which waits for the command however long the error took): zero, HOLD;
 - resumes on the next fresh error once none of these holds.
 Every command carries ``ttl`` (capped by the robot's ``command_ttl_max``), so a dead
 controller stops the arm by itself. On a lockstep plant the holds do not send an extra zero
@@ -258,7 +259,8 @@ class ControllerService:
             return f"estop: {self._estop.reason or 'engaged'}"
         if not self._source_alive:
             return f"liveliness: no {ERROR_SOURCES[self.opts.errors]} token"
-        if msg.latency > self.opts.deadline:
+        if msg.latency > self.opts.deadline and not self.lockstep:
+            # (a lockstep plant waits for the command: an error computed slowly still shows it)
             return f"deadline: error {msg.latency * 1e3:.0f} ms old on arrival"
         if not np.all(np.isfinite(msg.error)):
             return "non-finite error"

@@ -2,16 +2,21 @@
 
 One private deployment per run (unless ``--connect`` names one): a router, the simulator in
 lockstep (``covgs sim --clock lockstep``), the error source (the oracle, or learned
-perception with ``--errors perception --model M``) and, for every trial, a fresh controller.
-A trial:
+perception with ``--errors perception --model M``) and, for every trial, a fresh controller
+process: ``covgs controller`` (``--method uvs``, the default) or a baseline that replaces it
+(``--method replay|bc``: ``covgs baseline replay|bc``, flags from ``--method-arg``; these read
+no errors, so no error source runs). A trial:
 
-1. start ``covgs controller --errors <source>`` and wait for its token;
+0. (once, with an error source) reset until the source answers a frame: a subscriber's token
+   can be visible before the publishers route to it, and a lockstep frame is sent only once;
+1. start the controller process and wait for its token ``covgs/alive/controller/<id>``;
 2. ``sim/reset`` with ``{"seed", "hammer"}``: a new random grasp; the reply is the first Truth;
-3. if no error for the new frame follows within a second, publish one zero command, which is
-   how a lockstep sim is asked for its next frame;
-4. watch ``sim/truth`` and ``controller/state`` until the controller reports CONVERGED or
-   FAULT, or ``--max-sim-time`` (60 s) of simulated time has passed (a wall-clock bound backs
-   this up); stop the controller.
+3. watch ``sim/truth``, ``controller/state``, the errors and the commands until the controller
+   reports CONVERGED or FAULT, or ``--max-sim-time`` (60 s) of simulated time has passed (a
+   wall-clock bound backs this up); stop the controller. Whenever no command follows the
+   newest frame within ``--kick-after`` (1 s) of it (with an error source: of its error, which
+   is waited for up to ``--error-wait``), publish one zero command, which is how a lockstep sim
+   is asked for its next frame.
 
 The trial succeeds when, at the frame where it ended, the striking face's centre is within the
 face's radius (``truth.radii['hammer.face_center']``, from ``hammer.yaml``) of the nail's top
@@ -24,7 +29,12 @@ Output (``--json OUT``)::
       "successes", "steps_to_converge": {median, mean, max}, "final_distance_mm": {...},
       "final_angle_deg": {...}, "details": [{"trial", "seed", "success", "phase", "steps",
       "sim_time", "wall_time", "distance_m", "radius_m", "angle_deg", "strike_angle_deg",
-      "first_success_step", "detail"}, ...]}, ...]}
+      "first_success_step", "detail", "kicks", "error_norms", "phases"}, ...]}, ...]}
+
+``error_norms[k]`` / ``phases[k]``: the controller's ``ControllerState.error_norm`` (the
+normalised error's norm; a baseline reports its own measure) and phase for the frame ``k``
+steps after the reset (``error_seq = f0 + k``), from the first state published for it; None
+where the controller published none (or a NaN norm).
 """
 
 from __future__ import annotations
@@ -58,6 +68,7 @@ from covgs_shared.wire import WireError, decode_as
 from covgs_controller.metrics import trial_errors
 
 FINAL_PHASES = ("CONVERGED", "FAULT")
+KICK_SOURCE = "trials"  # JointCommand.source of the runner's own zero commands
 
 
 # ---------------------------------------------------------------------------- error sources
@@ -80,7 +91,11 @@ def _oracle_argv(ns: argparse.Namespace) -> list[str]:
 def _perception_argv(ns: argparse.Namespace) -> list[str]:
     if not ns.model:
         raise SystemExit("--errors perception needs --model M")
-    return [sys.executable, "-u", "-m", "covgs_perception", "--model", ns.model, *ns.source_arg]
+    # the frame set's cameras, given: a lockstep sim sends no images to learn them from until
+    # it is commanded, and the controller waits for the first error to command
+    cams = ["--cameras", ",".join(ns.camera_names)] if getattr(ns, "camera_names", None) else []
+    return [sys.executable, "-u", "-m", "covgs_perception", "--model", ns.model, *cams,
+            "--no-follow-jobs", *ns.source_arg]
 
 
 #: adding an error source is one entry here (and a key + token in the controller)
@@ -89,6 +104,38 @@ SOURCES = {
     "perception": ErrorSource("perception", "perception", _perception_argv,
                               lambda ns: f"covgs-il+uvs:{Path(ns.model).stem if ns.model else '?'}"),
 }
+
+
+
+# ---------------------------------------------------------------------------- methods
+
+
+@dataclass(frozen=True)
+class Method:
+    """The per-trial controller process: the UVS controller or a baseline replacing it."""
+
+    name: str  # the --method value
+    command: tuple[str, ...]  # covgs sub-command
+    label: Callable[[argparse.Namespace], str]
+    needs_errors: bool  # runs on an error source (else none is started)
+
+
+#: a baseline is a drop-in for the controller process: same token, same ControllerState stream
+METHODS = {
+    "uvs": Method("uvs", ("controller",), lambda ns: SOURCES[ns.errors].method(ns), True),
+    "replay": Method("replay", ("baseline", "replay"), lambda ns: "trajectory-replay", False),
+    "bc": Method("bc", ("baseline", "bc"), lambda ns: "behaviour-cloning", False),
+}
+
+
+def controller_argv(ns: argparse.Namespace, hammer: str, instance: str, session: list[str]) -> list[str]:
+    """The per-trial controller process; ``{hammer}`` in ``--method-arg`` is the trial's hammer."""
+    m = METHODS[ns.method]
+    extra = [a.replace("{hammer}", hammer) for a in ns.method_arg]
+    if m.name == "uvs":
+        return _covgs(*m.command, "--errors", ns.errors, "--instance", instance,
+                      *ns.controller_arg, *extra, *session)
+    return _covgs(*m.command, "--instance", instance, *extra, *session)
 
 
 # ---------------------------------------------------------------------------- processes
@@ -125,7 +172,13 @@ class Services:
     def check(self, name: str) -> None:
         p = self.procs.get(name)
         if p is not None and p.poll() is not None:
-            raise RuntimeError(f"{name} exited with code {p.returncode}; see {self.log_dir / name}.log")
+            tail = self.tail(name).replace("\n", "\n    ")
+            raise RuntimeError(f"{name} exited with code {p.returncode}; see {self.log_dir / name}.log:"
+                               f"\n    {tail}")
+
+    def tail(self, name: str, lines: int = 20) -> str:
+        f = self.log_dir / f"{name}.log"
+        return "\n".join(f.read_text(errors="replace").splitlines()[-lines:]) if f.exists() else ""
 
     def stop_all(self) -> None:
         for name in reversed(list(self.procs)):
@@ -164,20 +217,30 @@ def resolve_cameras(value: str) -> str:
 
 
 class Watcher:
-    """What a trial needs to see: truths by frame, controller states, error frames."""
+    """What a trial needs to see: truths by frame, controller states, error frames, commands.
 
-    def __init__(self, session: zenoh.Session, args: SessionArgs, error_key: str) -> None:
+    Arrival times (monotonic) of the newest frame, the newest error and the newest command let
+    the trial loop tell a stalled lockstep loop from a slow one.
+    """
+
+    def __init__(self, session: zenoh.Session, args: SessionArgs, error_key: str | None) -> None:
         keys = args.keys()
         self.cond = threading.Condition()
         self.truths: dict[int, Truth] = {}
         self.latest_truth: Truth | None = None
         self.states: list[ControllerState] = []
         self.last_error_seq = -1
+        self.frame_at = math.nan  # arrival of latest_truth
+        self.error_at: dict[int, float] = {}  # image_seq -> arrival of its error
+        self.command_at = math.nan  # arrival of the newest command (kicks too)
+        self.commands = 0  # commands since the count was last zeroed (kicks are counted by the runner)
         self._subs = [
             session.declare_subscriber(keys.sim_truth, self._cb(Truth, self._on_truth)),
             session.declare_subscriber(keys.controller_state, self._cb(ControllerState, self._on_state)),
-            session.declare_subscriber(error_key, self._cb(GeometricError, self._on_error)),
+            session.declare_subscriber(keys.cmd_joint_velocity, self._cb(JointCommand, self._on_command)),
         ]
+        if error_key is not None:
+            self._subs.append(session.declare_subscriber(error_key, self._cb(GeometricError, self._on_error)))
 
     def _cb(self, cls: Any, fn: Callable[[Any], None]) -> Callable[[zenoh.Sample], None]:
         def inner(sample: zenoh.Sample) -> None:
@@ -195,13 +258,24 @@ class Watcher:
         if len(self.truths) > 256:
             for k in sorted(self.truths)[:-128]:
                 del self.truths[k]
-        self.latest_truth = t
+        if self.latest_truth is None or t.frame_id >= self.latest_truth.frame_id:
+            self.latest_truth = t
+            self.frame_at = time.monotonic()
 
     def _on_state(self, s: ControllerState) -> None:
         self.states.append(s)
 
     def _on_error(self, e: GeometricError) -> None:
         self.last_error_seq = max(self.last_error_seq, e.image_seq)
+        self.error_at.setdefault(e.image_seq, time.monotonic())
+        if len(self.error_at) > 256:
+            for k in sorted(self.error_at)[:-128]:
+                del self.error_at[k]
+
+    def _on_command(self, c: JointCommand) -> None:
+        if c.source != KICK_SOURCE:
+            self.commands += 1
+            self.command_at = time.monotonic()
 
     def wait(self, pred: Callable[[], Any], timeout: float) -> Any:
         deadline = time.monotonic() + timeout
@@ -216,6 +290,22 @@ class Watcher:
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
+
+
+def step_series(states: list[ControllerState], f0: int,
+                last: int) -> tuple[list[float | None], list[str | None]]:
+    """(error norm, phase) per frame ``f0..last`` from the first state published for each."""
+    n = max(0, last - f0 + 1)
+    norms: list[float | None] = [None] * n
+    phases: list[str | None] = [None] * n
+    for s in states:
+        k = s.error_seq - f0
+        if 0 <= k < n:
+            if phases[k] is None:
+                phases[k] = s.phase
+            if norms[k] is None and math.isfinite(s.error_norm):
+                norms[k] = float(s.error_norm)
+    return norms, phases
 
 
 # ---------------------------------------------------------------------------- trials
@@ -236,6 +326,9 @@ class TrialResult:
     strike_angle_deg: float
     first_success_step: int | None
     detail: str = ""
+    kicks: int = 0  # zero commands the runner sent to a stalled lockstep loop
+    error_norms: list[float | None] = field(default_factory=list)  # per step, see the module doc
+    phases: list[str | None] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -252,12 +345,16 @@ class TrialRunner:
         self.args = args
         self.keys = args.keys()
         self.services = services
-        self.source = SOURCES[ns.errors]
+        self.method = METHODS[ns.method]
         self.session = open_session(args)
-        error_key = self.keys.oracle_error if ns.errors == "oracle" else self.keys.perception_error
+        error_key: str | None = None
+        if self.method.needs_errors:
+            error_key = self.keys.oracle_error if ns.errors == "oracle" else self.keys.perception_error
         self.watch = Watcher(self.session, args, error_key)
         self.kick_pub = self.session.declare_publisher(self.keys.cmd_joint_velocity)
         self.joint_names: list[str] = []
+        self._kicks = 0  # this trial's
+        self._reset_at = math.nan
 
     def close(self) -> None:
         self.watch.close()
@@ -290,25 +387,65 @@ class TrialRunner:
         """One zero command: a lockstep sim answers it with its next frame."""
         n = len(self.joint_names) or 7
         cmd = JointCommand(velocities=np.zeros(n), ttl=0.1, names=list(self.joint_names),
-                           source="trials", stamp=time.time())
+                           source=KICK_SOURCE, stamp=time.time())
         self.kick_pub.put(cmd.encode())
+
+    def _stalled(self, f0: int) -> bool:
+        """Called with the watcher's lock held: is the lockstep loop waiting for a command that
+        will not come?
+
+        Each command (the controller's or a kick) makes one frame after the reset frame ``f0``.
+        When the sim owes no frame, the newest one is waiting for its command; none is coming
+        when there is no error source, or the error of that frame arrived ``--kick-after`` ago,
+        or none came within ``--error-wait`` (a frame the source skipped). When the sim owes a
+        frame and nothing happened for 10 s, a command was lost on the way (or two arrived
+        within one step): ask again."""
+        w, ns, now = self.watch, self.ns, time.monotonic()
+        t = w.latest_truth
+        newest = t.frame_id if t is not None and t.frame_id >= f0 else f0
+        frame_at = w.frame_at if t is not None and t.frame_id >= f0 else self._reset_at
+        if w.commands + self._kicks > newest - f0:
+            last = max(frame_at, w.command_at if math.isfinite(w.command_at) else frame_at)
+            return now - last > max(10.0, 10 * ns.kick_after)
+        ref = frame_at
+        if self.method.needs_errors:
+            err_at = w.error_at.get(newest)
+            if err_at is None:
+                return now - frame_at > ns.error_wait
+            ref = max(ref, err_at)
+        return now - ref > ns.kick_after
+
+    def warm_up(self, seed: int, hammer: str, timeout: float = 120.0) -> None:
+        """Before the first trial: reset until the error source answers a frame (no controller
+        runs yet, so nothing moves). A subscriber's token can be visible before the publishers
+        route to it, and a lockstep sim sends each frame once: the first frame after the source
+        came up may never reach it."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            f = self.reset(seed, hammer).frame_id
+
+            def answered(f: int = f) -> bool:
+                return self.watch.last_error_seq >= f
+
+            if self.watch.wait(answered, 3.0):
+                return
+            self.services.check(self.ns.errors)
+        raise RuntimeError(f"the error source answered no frame in {timeout:.0f} s")
 
     def run_trial(self, hammer: str, trial: int, seed: int) -> TrialResult:
         ns = self.ns
         name = f"ctl-{hammer}-{trial}-{uuid.uuid4().hex[:4]}"
-        argv = _covgs("controller", "--errors", self.source.name, "--instance", name,
-                      *ns.controller_arg, *self.args.to_argv())
-        self.services.start("controller", argv)
+        self.services.start("controller", controller_argv(ns, hammer, name, self.args.to_argv()))
         wall0 = time.monotonic()
+        self._kicks = 0
         try:
             self._wait_alive("controller", 60.0, proc="controller", instance=name)
-            t0 = self.reset(seed, hammer)
-            f0 = t0.frame_id
             with self.watch.cond:
                 self.watch.states.clear()
-            got = self.watch.wait(lambda: self.watch.last_error_seq >= f0, 1.5)
-            if not got:
-                self.kick()
+                self.watch.commands = 0
+            t0 = self.reset(seed, hammer)
+            f0 = t0.frame_id
+            self._reset_at = time.monotonic()
             first_ok: int | None = None
             checked = f0 - 1
             final: ControllerState | None = None
@@ -324,9 +461,16 @@ class TrialRunner:
                 return bool(t is not None and t.frame_id >= f0 and t.stamp - t0.stamp >= ns.max_sim_time)
 
             while time.monotonic() < wall_limit:
-                if self.watch.wait(done, 1.0):
-                    break
+                if self.watch.wait(lambda: done() or self._stalled(f0), 1.0):
+                    if done():
+                        break
+                    with self.watch.cond:
+                        self._kicks += 1
+                        self.watch.command_at = time.monotonic()
+                    self.kick()
                 self.services.check("controller")
+                if self.method.needs_errors:
+                    self.services.check(ns.errors)
                 # the success criterion per frame, for the first frame it held
                 with self.watch.cond:
                     frames = sorted(k for k in self.watch.truths if k > checked)
@@ -346,6 +490,7 @@ class TrialRunner:
                     self.watch.states[-1].phase if self.watch.states else "?")
                 detail = final.detail if final is not None else (
                     "timeout" if time.monotonic() >= wall_limit else "sim time limit")
+                norms, phases = step_series(self.watch.states, f0, end.frame_id)
         finally:
             self.services.stop("controller")
         err = trial_errors(end)
@@ -355,7 +500,7 @@ class TrialRunner:
             phase=phase, steps=end.frame_id - f0, sim_time=end.stamp - t0.stamp,
             wall_time=time.monotonic() - wall0, distance_m=err.distance_m, radius_m=err.radius_m,
             angle_deg=err.angle_deg, strike_angle_deg=err.strike_angle_deg,
-            first_success_step=first_ok, detail=detail,
+            first_success_step=first_ok, detail=detail, kicks=self._kicks, error_norms=norms, phases=phases,
         )
 
 
@@ -375,7 +520,14 @@ def summarise(method: str, hammer: str, cameras: str, results: list[TrialResult]
 def build_parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description="Hammering trials with random grasps.",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--errors", choices=sorted(SOURCES), default="oracle")
+    p.add_argument("--method", choices=sorted(METHODS), default="uvs",
+                   help="the per-trial controller process: covgs controller (uvs) or a baseline "
+                        "replacing it (covgs baseline replay|bc; no error source runs)")
+    p.add_argument("--method-arg", action="append", default=[],
+                   help="extra flag for the method's process, '{hammer}' filled in (repeat; e.g. "
+                        "--method replay --method-arg=--trajectory --method-arg=traj_{hammer}.json)")
+    p.add_argument("--errors", choices=sorted(SOURCES), default="oracle",
+                   help="the error source of --method uvs")
     p.add_argument("--model", default=None, help="perception model (with --errors perception)")
     p.add_argument("--hammers", default="A,B,C,D")
     p.add_argument("--trials", type=int, default=10)
@@ -385,9 +537,14 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--max-sim-time", type=float, default=60.0, help="simulated seconds per trial")
     p.add_argument("--max-wall", type=float, default=300.0, help="wall-clock bound per trial (s)")
     p.add_argument("--max-angle", type=float, default=10.0, help="success: head axis within this (deg)")
+    p.add_argument("--kick-after", type=float, default=1.0,
+                   help="a zero command when no command follows a frame (or its error) this long (s)")
+    p.add_argument("--error-wait", type=float, default=10.0,
+                   help="how long a frame's error may take before the frame counts as skipped (s)")
     p.add_argument("--json", default=None, help="write the results here")
     p.add_argument("--controller-arg", action="append", default=[],
-                   help="extra flag for every controller (repeat; e.g. --controller-arg=--gain=1.5)")
+                   help="extra flag for every covgs controller (--method uvs; repeat; e.g. "
+                        "--controller-arg=--gain=1.5)")
     p.add_argument("--sim-arg", action="append", default=[], help="extra flag for the simulator")
     p.add_argument("--source-arg", action="append", default=[], help="extra flag for the error source")
     p.add_argument("--log-dir", default=None, help="service logs (default: a temporary folder)")
@@ -396,7 +553,14 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
-    ns = build_parser(prog).parse_args(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(prog)
+    ns = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    method = METHODS[ns.method]
+    if not method.needs_errors and (ns.controller_arg or ns.source_arg):
+        parser.error(f"--method {ns.method} runs no covgs controller and no error source: "
+                     "give its flags with --method-arg")
+    if method.needs_errors and ns.errors == "perception" and not ns.model:
+        parser.error("--errors perception needs --model M")
     hammers = [h.strip() for h in ns.hammers.split(",") if h.strip()]
     cameras_file = resolve_cameras(ns.cameras)
     cameras_name = Path(cameras_file).stem
@@ -425,10 +589,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
                                      "--seed", str(ns.seed),
                                      # frames come from commands only, not from waiting
                                      "--lockstep-timeout", "3600", *ns.sim_arg, *args.to_argv()))
-        services.start(source.name, [*source.argv(ns), *args.to_argv()])
         runner = TrialRunner(ns, args, services)
         runner._wait_alive("sim", 120.0, proc="sim")
-        runner._wait_alive(source.service, 120.0, proc=source.name)
         from covgs_shared.messages import RobotDescription
 
         desc = runner.session.get(runner.keys.describe, timeout=10.0)
@@ -436,8 +598,13 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
             if reply.ok is not None:
                 d = decode_as(RobotDescription, reply.ok.payload.to_bytes())
                 runner.joint_names = list(d.joint_names)
-        method = source.method(ns)
-        print(f"{prog}: {method}, cameras {cameras_name}, hammers {','.join(hammers)}, "
+                ns.camera_names = [c.name for c in d.cameras]
+        if method.needs_errors:
+            services.start(source.name, [*source.argv(ns), *args.to_argv()])
+            runner._wait_alive(source.service, 120.0, proc=source.name)
+            runner.warm_up(ns.seed, hammers[0])
+        label = method.label(ns)
+        print(f"{prog}: {label}, cameras {cameras_name}, hammers {','.join(hammers)}, "
               f"{ns.trials} trials each; logs in {log_dir}", flush=True)
         for hi, hammer in enumerate(hammers):
             trial_results = []
@@ -450,7 +617,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
                       f"{r.phase:<9} steps {r.steps:<4} first-ok {first:<4} "
                       f"d {1e3 * r.distance_m:6.1f} mm (r {1e3 * r.radius_m:.0f})  "
                       f"angle {r.angle_deg:5.1f} deg  wall {r.wall_time:5.1f} s  {r.detail}", flush=True)
-            summary = summarise(method, hammer, cameras_name, trial_results)
+            summary = summarise(label, hammer, cameras_name, trial_results)
             results.append(summary)
             print(f"{hammer}: success {summary['successes']}/{summary['trials']} "
                   f"({100 * summary['success_rate']:.0f}%), median steps "
@@ -460,7 +627,10 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
             runner.close()
         services.stop_all()
     out = {
-        "config": {"errors": ns.errors, "model": ns.model, "cameras": cameras_name,
+        "config": {"method": ns.method, "method_label": label,
+                   "method_args": ns.method_arg,
+                   "errors": ns.errors if method.needs_errors else None,
+                   "model": ns.model if method.needs_errors else None, "cameras": cameras_name,
                    "cameras_file": cameras_file, "hammers": hammers, "trials": ns.trials,
                    "seed": ns.seed, "period": ns.period, "max_sim_time": ns.max_sim_time,
                    "max_angle_deg": ns.max_angle, "controller_args": ns.controller_arg,
@@ -470,8 +640,9 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
     if ns.json:
         Path(ns.json).parent.mkdir(parents=True, exist_ok=True)
         Path(ns.json).write_text(json.dumps(out, indent=2))
-    print("\nmethod            hammer  cameras  success")
+    w = max([len("method"), *(len(row["method"]) for row in results)])
+    print(f"\n{'method':<{w}} hammer  cameras  success")
     for row in results:
-        print(f"{row['method']:<17} {row['hammer']:<7} {row['cameras']:<8} "
+        print(f"{row['method']:<{w}} {row['hammer']:<7} {row['cameras']:<8} "
               f"{row['successes']}/{row['trials']}")
     return 0

@@ -25,30 +25,49 @@ def main(argv: list[str] | None = None, prog: str = "covgs perception") -> int:
     p.add_argument("--overlay", action="store_true", help="publish the images with the selection drawn")
     p.add_argument("--no-follow-jobs", action="store_true",
                    help="do not switch to new models announced by the trainer")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads for selection (default 1: the models are small, and more "
+                        "threads than free cores make it many times slower)")
     add_session_args(p)
     ns = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("covgs.perception")
 
-    from covgs_perception.service import PerceptionService, newest_from_trainer
+    if ns.threads < 1:
+        p.error("--threads must be at least 1")
+    import torch
+
+    torch.set_num_threads(ns.threads)
+
+    from covgs_perception.service import PerceptionService, newest_job
 
     node = Node("perception", SessionArgs.from_namespace(ns))
     svc = PerceptionService(
         node, task=ns.task, cameras=[c for c in ns.cameras.split(",") if c] or None,
         overlay=ns.overlay, follow_jobs=not ns.no_follow_jobs, top_p=ns.top_p, token=ns.token,
+        trainer_url=ns.trainer_url,
     )
     try:
         if ns.model:
             svc.load(ns.model)
         elif ns.trainer_url:
+            import httpx
+
             deadline = time.monotonic() + ns.wait_model
             while True:
-                location = newest_from_trainer(ns.trainer_url, ns.task, ns.token)
-                if location or time.monotonic() >= deadline:
+                try:
+                    found = newest_job(ns.trainer_url, ns.task, ns.token)
+                except httpx.TransportError as e:  # not up yet: keep asking until the deadline
+                    if time.monotonic() >= deadline:
+                        raise
+                    log.info("trainer not reachable yet (%s)", e)
+                    found = None
+                if found or time.monotonic() >= deadline:
                     break
-                time.sleep(1.0)
-            if location:
-                svc.load(location)
+                time.sleep(min(1.0, max(0.0, deadline - time.monotonic())))
+            if found:
+                log.info("loading the model of job %s from %s", *found)
+                svc.load(found[1], job_id=found[0])
             else:
                 log.warning("the trainer has no model for %s yet; waiting for a job to succeed", ns.task)
     except Exception as e:

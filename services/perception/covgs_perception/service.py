@@ -22,9 +22,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
+from urllib.parse import quote
 
 import numpy as np
-
 from covgs_shared.bus import LatestSlot, Node
 from covgs_shared.messages import ConstraintBlock, GeometricError, Image, JobStatus
 from covgs_shared.task import TaskSpec
@@ -112,8 +112,7 @@ def fetch_artifact(location: str, token: str | None = None) -> str:
     if location.startswith(("http://", "https://")):
         import httpx
 
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
-        r = httpx.get(location, headers=headers, timeout=60.0, follow_redirects=True)
+        r = httpx.get(location, headers=_auth(token), timeout=60.0, follow_redirects=True)
         r.raise_for_status()
         fd, tmp = tempfile.mkstemp(prefix="covgs-model-", suffix=".pt")
         with open(fd, "wb") as f:
@@ -124,20 +123,42 @@ def fetch_artifact(location: str, token: str | None = None) -> str:
     return location
 
 
-def newest_from_trainer(url: str, task: str, token: str | None = None) -> str | None:
-    """The artifact of the newest SUCCEEDED job of ``task`` on a trainer, or None."""
+def newest_job(url: str, task: str, token: str | None = None) -> tuple[str, str] | None:
+    """(job id, model URL) of the newest SUCCEEDED job of ``task`` on a trainer, or None.
+
+    The trainer answers ``GET /api/jobs`` with ``{"jobs": [JobInfo...]}``; a JobInfo's
+    ``artifact`` is the model's file name among the job's artifacts, served at
+    ``/api/jobs/{id}/artifacts/{name}`` (``/api/jobs/{id}/model`` serves the same file).
+    """
     import httpx
 
-    headers = {"Authorization": f"Bearer {token}"} if token else {}
-    r = httpx.get(f"{url.rstrip('/')}/api/jobs", headers=headers, timeout=10.0)
+    base = url.rstrip("/")
+    r = httpx.get(f"{base}/api/jobs", params={"status": "SUCCEEDED"},
+                  headers=_auth(token), timeout=10.0)
     r.raise_for_status()
     body = r.json()
     jobs = body["jobs"] if isinstance(body, dict) else body
     done = [j for j in jobs if j.get("status") == "SUCCEEDED" and j.get("task") == task]
     if not done:
         return None
-    newest = max(done, key=lambda j: j.get("end_time") or j.get("created") or 0)
-    return f"{url.rstrip('/')}/api/jobs/{newest['job_id']}/artifacts/model"
+    newest = max(done, key=lambda j: j.get("ended") or j.get("created") or 0)
+    return str(newest["job_id"]), model_url(base, str(newest["job_id"]), newest.get("artifact") or "")
+
+
+def newest_from_trainer(url: str, task: str, token: str | None = None) -> str | None:
+    """The model URL of the newest SUCCEEDED job of ``task`` on a trainer, or None."""
+    found = newest_job(url, task, token)
+    return found[1] if found else None
+
+
+def model_url(trainer_url: str, job_id: str, artifact: str = "") -> str:
+    """Where a trainer serves a job's model: the named artifact, or the job's model."""
+    base = f"{trainer_url.rstrip('/')}/api/jobs/{quote(job_id, safe='')}"
+    return f"{base}/artifacts/{quote(artifact)}" if artifact else f"{base}/model"
+
+
+def _auth(token: str | None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"} if token else {}
 
 
 def draw_overlay(rgb: np.ndarray, blocks: list[ConstraintBlock]) -> np.ndarray:
@@ -148,6 +169,8 @@ def draw_overlay(rgb: np.ndarray, blocks: list[ConstraintBlock]) -> np.ndarray:
     colours = {"point_to_point": (255, 60, 60), "line_to_line": (60, 220, 60),
                "point_to_line": (60, 120, 255)}
     for b in blocks:
+        if not np.all(np.isfinite(b.pixels)):
+            continue  # no instance on this camera (too few features): nothing to draw
         c = colours.get(b.kind, (255, 255, 0))
         pts = [tuple(int(round(x)) for x in p) for p in b.pixels]
         if b.kind == "line_to_line" and len(pts) == 4:
@@ -164,7 +187,7 @@ class PerceptionService:
     def __init__(self, node: Node, task: str, model: Selector | None = None,
                  loader: ModelLoader = default_loader, cameras: list[str] | None = None,
                  overlay: bool = False, follow_jobs: bool = True, top_p: int = 1,
-                 token: str | None = None) -> None:
+                 token: str | None = None, trainer_url: str | None = None) -> None:
         self.node = node
         self.task_name = task
         self._loader = loader
@@ -175,6 +198,11 @@ class PerceptionService:
         self._overlay = overlay
         self._top_p = top_p
         self._token = token
+        self._trainer_url = trainer_url
+        # the job whose model is served (or being loaded), and the newest load asked for: an
+        # older load that finishes after a newer one was asked for is thrown away
+        self._job_id = ""
+        self._load_seq = 0
         self._stop = threading.Event()
         self._overlay_pubs: dict[str, Any] = {}
         self.latencies: list[float] = []
@@ -190,31 +218,68 @@ class PerceptionService:
         with self._model_lock:
             return self._model
 
-    def swap(self, model: Selector) -> None:
+    def swap(self, model: Selector, seq: int | None = None) -> bool:
+        """Serve ``model`` from the next frame set on. With ``seq`` (a load's number), only if
+        no newer load was asked for meanwhile; says whether it swapped."""
         if model.task.name != self.task_name:
             raise ValueError(f"model is for task {model.task.name!r}, not {self.task_name!r}")
         with self._model_lock:
+            if seq is not None and seq != self._load_seq:
+                log.info("a newer model was announced meanwhile; not serving %s", model_id(model))
+                return False
             self._model = model
         self.node.counters.inc("model_swaps")
         self.node.detail = f"model {model_id(model)}"
         log.info("serving model %s", model_id(model))
+        return True
 
-    def load(self, location: str) -> None:
-        self.swap(self._loader(fetch_artifact(location, self._token)))
+    def load(self, location: str, job_id: str = "") -> None:
+        """Load the model at ``location`` (a path or URL) and serve it."""
+        with self._model_lock:
+            self._load_seq += 1
+            seq = self._load_seq
+            if job_id:
+                self._job_id = job_id
+        self._load(location, seq)
+
+    def _load(self, location: str, seq: int) -> None:
+        path = fetch_artifact(location, self._token)
+        try:
+            model = self._loader(path)
+        finally:
+            if path != location:  # downloaded to a temporary file
+                Path(path).unlink(missing_ok=True)
+        self.swap(model, seq)
+
+    def _location(self, st: JobStatus) -> str:
+        """Where to fetch the model of a job: its ``artifact`` when it is a URL or a path seen
+        here, else (a trainer on another machine) the trainer's URL for the job's model."""
+        loc = st.artifact
+        if (self._trainer_url and not loc.startswith(("http://", "https://"))
+                and not Path(loc).exists()):
+            return model_url(self._trainer_url, st.job_id)
+        return loc
 
     def _on_job(self, st: JobStatus, key: str) -> None:
         if st.status != "SUCCEEDED" or st.task != self.task_name or not st.artifact:
             return
-        current = self.model
-        if current is not None and st.job_id and st.job_id == current.info.get("job_id"):
-            return
+        with self._model_lock:
+            if st.job_id and st.job_id == self._job_id:
+                return  # the model of this job is served or being loaded already
+            self._job_id = st.job_id
+            self._load_seq += 1
+            seq = self._load_seq
+        location = self._location(st)
 
         def load_in_background() -> None:
             try:
-                self.load(st.artifact)
+                self._load(location, seq)
             except Exception:
+                with self._model_lock:
+                    if self._load_seq == seq:  # let a later announcement of the job retry
+                        self._job_id = ""
                 self.node.counters.inc("model_load_errors")
-                log.exception("could not load the model of job %s", st.job_id)
+                log.exception("could not load the model of job %s from %s", st.job_id, location)
 
         threading.Thread(target=load_in_background, daemon=True, name="model-loader").start()
 
@@ -230,7 +295,7 @@ class PerceptionService:
         if model is None:
             self.node.counters.inc("frames_without_model")
             return None
-        rgb = {cam: img.rgb() for cam, img in fs.images.items()}
+        rgb = {cam: np.ascontiguousarray(img.rgb()) for cam, img in fs.images.items()}
         blocks = model.select(rgb, top_p=self._top_p)
         msg = GeometricError(
             task=self.task_name, error=GeometricError.stack(blocks), blocks=blocks,

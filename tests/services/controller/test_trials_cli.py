@@ -31,3 +31,66 @@ def test_trials_with_the_oracle_report_success_per_hammer(tmp_path):
     assert d["distance_m"] < d["radius_m"] and d["angle_deg"] < 10.0
     assert 0 < d["steps"] < 600 and d["sim_time"] == pytest.approx(d["steps"] * 0.1, abs=0.05)
     assert d["first_success_step"] is not None and d["first_success_step"] <= d["steps"]
+    # the per-step series of the run report: one entry per frame from the reset to the end
+    norms, phases = d["error_norms"], d["phases"]
+    assert len(norms) == len(phases) == d["steps"] + 1
+    assert sum(n is None for n in norms) <= 2
+    assert norms[-1] < 0.004 < norms[0]
+    assert phases[-1] == "CONVERGED" and {"EXPLORE", "SERVO"} <= set(phases)
+    assert data["config"]["method"] == "uvs" and data["config"]["errors"] == "oracle"
+
+
+def test_step_series_takes_the_first_state_of_each_frame():
+    from covgs_controller.trials import step_series
+    from covgs_shared.messages import ControllerState as S
+
+    states = [S(phase="IDLE", error_seq=-1), S(phase="EXPLORE", error_norm=0.5, error_seq=10),
+              S(phase="EXPLORE", error_norm=0.5, error_seq=10),  # a heartbeat
+              S(phase="HOLD", error_seq=11),  # no norm yet: the next state of the frame has it
+              S(phase="SERVO", error_norm=0.4, error_seq=11), S(phase="SERVO", error_norm=0.1, error_seq=13),
+              S(phase="CONVERGED", error_norm=0.01, error_seq=99)]  # after the end
+    norms, phases = step_series(states, f0=10, last=13)
+    assert norms == [0.5, 0.4, None, 0.1]
+    assert phases == ["EXPLORE", "HOLD", None, "SERVO"]
+
+
+def test_baseline_methods_take_their_flags_from_method_arg(tmp_path):
+    run = subprocess.run(covgs_cmd("eval", "trials", "--method", "replay", "--controller-arg=--gain=2"),
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "--method-arg" in run.stderr
+    from argparse import Namespace
+
+    from covgs_controller.trials import controller_argv
+
+    ns = Namespace(method="replay", method_arg=["--trajectory", "t_{hammer}.json"], controller_arg=[],
+                   errors="oracle")
+    argv = controller_argv(ns, "C", "ctl-1", ["--mode", "client"])
+    assert argv[-8:] == ["baseline", "replay", "--instance", "ctl-1", "--trajectory", "t_C.json",
+                         "--mode", "client"]
+
+
+@pytest.mark.slow
+def test_trials_with_trajectory_replay_instead_of_the_controller(tmp_path):
+    """--method replay: the baseline process replaces the controller; no error source runs."""
+    pytest.importorskip("covgs_baselines.tracking")
+    traj = tmp_path / "traj_B.json"
+    rec = subprocess.run(covgs_cmd("baseline", "record-trajectory", "--hammer", "B", "--out", str(traj)),
+                         capture_output=True, text=True, timeout=120)
+    assert rec.returncode == 0, rec.stdout + rec.stderr
+    out = tmp_path / "trials.json"
+    run = subprocess.run(
+        covgs_cmd("eval", "trials", "--method", "replay", "--method-arg=--trajectory",
+                  f"--method-arg={tmp_path}/traj_{{hammer}}.json", "--hammers", "B", "--trials", "1",
+                  "--seed", "7", "--json", str(out), "--log-dir", str(tmp_path / "logs"),
+                  "--sim-arg=--width=160", "--sim-arg=--height=120"),
+        capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stdout + run.stderr
+    data = json.loads(out.read_text())
+    assert data["config"]["method"] == "replay" and data["config"]["errors"] is None
+    (res,) = data["results"]
+    assert res["method"] == "trajectory-replay"
+    (d,) = res["details"]
+    # the replay runs the recorded path open loop: it ends, whether or not the grasp let it hit
+    assert d["phase"] == "CONVERGED" and d["detail"].startswith("end of trajectory")
+    assert len(d["error_norms"]) == d["steps"] + 1 and "SERVO" in d["phases"]
+    assert not (tmp_path / "logs" / "oracle.log").exists()

@@ -1,0 +1,122 @@
+"""Benchmarks: selection frames per second against N keypoints, and full training time.
+
+``covgs bench selection``: PP and LL selection together on one 640x480 image for
+N = 50, 100, 200, 400 keypoints, and the growth exponent ``a`` of ``cost ~ N^a`` (a least
+squares fit of log time on log N). Timed twice: the selection from features on (node
+encoders, pruning, graph encoders), and with the ORB extraction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from covgs_shared.task import load_task
+
+from covgs_perception.learn.features import FeatureExtractor
+from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions, load_model
+
+
+def clutter_image(width: int = 640, height: int = 480, seed: int = 0) -> np.ndarray:
+    """A textured image with plenty of corners (when no dataset frame is given)."""
+    rng = np.random.default_rng(seed)
+    img = np.full((height, width, 3), 110, np.uint8)
+    for _ in range(400):
+        c = tuple(int(x) for x in rng.integers(0, 255, 3))
+        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
+        s = int(rng.integers(3, 25))
+        cv2.rectangle(img, (x, y), (x + s, y + int(rng.integers(3, 25))), c, -1)
+    return img
+
+
+def growth_exponent(ns: list[float], times: list[float]) -> float:
+    return float(np.polyfit(np.log(ns), np.log(times), 1)[0])
+
+
+def bench_selection(model: TaskModel, image: np.ndarray, ns: list[int], repeats: int
+                    ) -> dict[str, Any]:
+    rows = []
+    for n in ns:
+        ext = FeatureExtractor(n, model.cfg.patch_size, fast_threshold=5, oversample=2.0)
+        feats = ext(image)
+        model.select_features(feats)  # warm-up
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            model.select_features(feats)
+        t_sel = (time.perf_counter() - t0) / repeats
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            model.select_features(ext(image))
+        t_all = (time.perf_counter() - t0) / repeats
+        rows.append({"n": n, "n_found": len(feats), "select_ms": 1e3 * t_sel,
+                     "fps": 1.0 / t_sel, "with_orb_ms": 1e3 * t_all, "fps_with_orb": 1.0 / t_all})
+    found = [float(r["n_found"]) for r in rows]
+    return {"rows": rows,
+            "exponent": growth_exponent(found, [r["select_ms"] for r in rows]),
+            "exponent_with_orb": growth_exponent(found, [r["with_orb_ms"] for r in rows])}
+
+
+def main(argv: list[str] | None = None, prog: str = "covgs bench selection") -> int:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    ap.add_argument("--model", help="a model file (default: an untrained model, same cost)")
+    ap.add_argument("--task", default="hammering")
+    ap.add_argument("--image", help="an image file to select on (default: synthetic clutter)")
+    ap.add_argument("--n", type=int, nargs="+", default=[50, 100, 200, 400])
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", help="write the figures here")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    if a.model:
+        model = load_model(a.model)
+    else:
+        task = load_task(a.task)
+        cfg = ModelConfig()
+        model = TaskModel(task, cfg, build_functions(task, cfg))
+    if a.image:
+        bgr = cv2.imread(a.image)
+        if bgr is None:
+            print(f"{prog}: cannot read {a.image}", file=sys.stderr)
+            return 2
+        image = np.ascontiguousarray(bgr[..., ::-1])
+    else:
+        image = clutter_image()
+    res = bench_selection(model, image, a.n, a.repeats)
+    print(f"{'N':>5} {'found':>5} {'select ms':>10} {'fps':>7} {'+ORB ms':>9} {'fps':>7}")
+    for r in res["rows"]:
+        print(f"{r['n']:5d} {r['n_found']:5d} {r['select_ms']:10.2f} {r['fps']:7.1f} "
+              f"{r['with_orb_ms']:9.2f} {r['fps_with_orb']:7.1f}")
+    print(f"growth exponent: {res['exponent']:.2f} (selection), "
+          f"{res['exponent_with_orb']:.2f} (with ORB); threads {a.threads}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+def training_main(argv: list[str] | None = None, prog: str = "covgs bench training") -> int:
+    """Time a full training run (data preparation included unless cached)."""
+    from covgs_perception.learn.cli import add_train_args, run_training
+
+    ap = argparse.ArgumentParser(prog=prog, description="time a full CoVGS-IL training run")
+    add_train_args(ap)
+    ap.add_argument("--out", help="model file (default: a temporary one)")
+    a = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(a.out) if a.out else Path(tmp) / "bench_model.pt"
+        t0 = time.monotonic()
+        res = run_training(a, out, prog)
+        if res is None:
+            return 1
+        total = time.monotonic() - t0
+    print(f"training: {total:.1f}s wall ({total / 60:.1f} min) for {res.steps} steps on "
+          f"{len(a.dataset)} datasets; target < 900 s")
+    return 0

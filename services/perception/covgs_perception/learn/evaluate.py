@@ -1,0 +1,343 @@
+"""Evaluation of selection against ground truth: Acc, ConAcc, baselines, the report.
+
+A frame's top-1 selection is *correct* (the test of issue 4):
+
+* point: the feature lies within the projected region of its truth point, the truth radius
+  projected at the point's depth plus 4 pixels;
+* line: both points lie within the projected tube of the truth axis (the axis segment, radius
+  projected at the axis' mean depth plus 4 pixels), and the line's direction is within 10
+  degrees of the projected axis.
+
+Acc of a video is the share of correct frames; ConAcc the lag-1 autocorrelation of the norm of
+the selected constraint's error over the video (:func:`conacc`). A video here is one camera
+of one episode (selection is per camera). Methods: ``covgs`` (the model), ``random`` (a
+uniformly random instance of the frame) and ``hand_tracking`` (the right features picked on
+the first frame from the truth, then tracked with pyramidal Lucas-Kanade; never re-picked).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from covgs_shared import geometry
+from covgs_shared.messages import Truth
+from covgs_shared.task import ConstraintSpec
+
+from covgs_perception.learn import data, graphs
+from covgs_perception.learn.features import Features
+from covgs_perception.learn.model import Selection, TaskModel, load_model
+
+MARGIN_PX = 4.0
+ANGLE_DEG = 10.0
+METHODS = ("covgs", "random", "hand_tracking")
+
+
+def _truth_px(truth: Truth, cam: str, name: str) -> np.ndarray:
+    return np.asarray(truth.points_px[cam][name], np.float64)
+
+
+def point_ok(y: np.ndarray, truth: Truth, cam: str, K: np.ndarray, name: str) -> bool:
+    p = _truth_px(truth, cam, name)
+    r = float(geometry.projected_radius(K, truth.radii[name], p[2])) + MARGIN_PX
+    return bool(np.linalg.norm(np.asarray(y, np.float64) - p[:2]) <= r)
+
+
+def line_ok(ya: np.ndarray, yb: np.ndarray, truth: Truth, cam: str, K: np.ndarray,
+            name: str) -> bool:
+    a = _truth_px(truth, cam, f"{name}.from")
+    b = _truth_px(truth, cam, f"{name}.to")
+    r = float(geometry.projected_radius(K, truth.radii[name], 0.5 * (a[2] + b[2]))) + MARGIN_PX
+    d = geometry.point_to_segment_distance(np.stack([ya, yb]), a[:2], b[:2])
+    ang = float(geometry.line_angle_deg(ya, yb, a[:2], b[:2]))
+    return bool((d <= r).all() and ang <= ANGLE_DEG)
+
+
+def correct(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str, K: np.ndarray
+            ) -> bool:
+    """The correctness test of the module doc, for one instance's pixels (k, 2) in node order."""
+    px = np.asarray(pixels, np.float64)
+    if not np.isfinite(px).all():
+        return False
+    if spec.kind == "point_to_point":
+        return (point_ok(px[0], truth, cam, K, spec.tool)
+                and point_ok(px[1], truth, cam, K, spec.target))
+    if spec.kind == "point_to_line":
+        return (point_ok(px[0], truth, cam, K, spec.tool)
+                and line_ok(px[1], px[2], truth, cam, K, spec.target))
+    return (line_ok(px[0], px[1], truth, cam, K, spec.tool)
+            and line_ok(px[2], px[3], truth, cam, K, spec.target))
+
+
+def conacc(x: Sequence[float]) -> float:
+    """Lag-1 autocorrelation ``sum (x_t - m)(x_{t+1} - m) / sum (x_t - m)^2`` (NaN-free part);
+    1.0 for a constant series (perfectly consistent), NaN for fewer than 3 values."""
+    a = np.asarray([v for v in x if np.isfinite(v)], np.float64)
+    if len(a) < 3:
+        return float("nan")
+    d = a - a.mean()
+    den = float((d * d).sum())
+    if den < 1e-12:
+        return 1.0
+    return float((d[:-1] * d[1:]).sum() / den)
+
+
+# --------------------------------------------------------------------------- selectors
+
+def random_selection(spec: ConstraintSpec, feats: Features, rng: np.random.Generator,
+                     min_line_length: float) -> np.ndarray:
+    """A uniformly random instance of the frame, (k, 2) pixels (NaN when there is none).
+    Drawn part by part (never enumerating the N^4 instances)."""
+    n = len(feats)
+    k = graphs.structure(spec.kind).n_nodes
+    if n < k:
+        return np.full((k, 2), np.nan)
+    for _ in range(200):
+        idx = rng.choice(n, k, replace=False)
+        px = feats.xy[idx].astype(np.float64)
+        lines_ok = all(np.linalg.norm(px[g[0]] - px[g[1]]) >= min_line_length
+                       for g in graphs.structure(spec.kind).groups if len(g) == 2)
+        if lines_ok:
+            return graphs.orient_lines(px, spec.kind)
+    return np.full((k, 2), np.nan)
+
+
+class HandTracker:
+    """The hand-tracking baseline for one constraint on one video."""
+
+    def __init__(self, spec: ConstraintSpec) -> None:
+        self.spec = spec
+        self.pts: np.ndarray | None = None
+        self.prev: np.ndarray | None = None
+
+    def step(self, image: np.ndarray, feats: Features, truth: Truth, cam: str) -> np.ndarray:
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if self.pts is None:
+            # pick by hand: for each node the nearest keypoint to its truth point when it is
+            # close enough to count, else the truth pixel itself (a person would click there)
+            picks = []
+            for key in self.spec.node_keys():
+                p = _truth_px(truth, cam, key)[:2]
+                if len(feats):
+                    d = np.linalg.norm(feats.xy - p, axis=1)
+                    i = int(np.argmin(d))
+                    picks.append(feats.xy[i] if d[i] <= MARGIN_PX else p)
+                else:
+                    picks.append(p)
+            self.pts = np.array(picks, np.float32)
+        else:
+            assert self.prev is not None
+            nxt, st, _ = cv2.calcOpticalFlowPyrLK(
+                self.prev, gray, self.pts.reshape(-1, 1, 2), None, winSize=(21, 21), maxLevel=3)
+            ok = st[:, 0] == 1
+            self.pts = np.where(ok[:, None], nxt[:, 0], self.pts).astype(np.float32)
+        self.prev = gray
+        return graphs.orient_lines(self.pts.astype(np.float64), self.spec.kind)
+
+
+# --------------------------------------------------------------------------- evaluation
+
+@dataclass
+class VideoResult:
+    method: str
+    hammer: str
+    constraint: str
+    video: str
+    correct: list[bool] = field(default_factory=list)
+    norms: list[float] = field(default_factory=list)
+    z0: list[float] = field(default_factory=list)
+
+
+def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
+                       max_frames: int | None = None, log: Any = None,
+                       keep_frames: bool = True) -> dict[str, Any]:
+    """Run the three methods over every (episode, camera) of the datasets ``videos``.
+
+    Returns {"results": [...records...], "videos": [...], "examples": {...}} where examples hold,
+    per hammer, one frame with the covgs selections (for the report's pictures).
+    """
+    rng = np.random.default_rng(seed)
+    per_video: list[VideoResult] = []
+    examples: dict[str, Any] = {}
+    names = []
+    for src in videos:
+        od = data.open_dataset(src)
+        Ks = {c.name: np.asarray(c.K, np.float64) for c in od.ds.cameras}
+        for ep in od.ds.episodes:
+            hammer = str(ep.hammer)
+            cams = sorted(Ks)
+            res = {(m, cam, c.kind): VideoResult(m, hammer, c.kind, f"{od.name}#{ep.index}/{cam}")
+                   for m in METHODS for cam in cams for c in model.task.constraints}
+            trackers = {(cam, i): HandTracker(c) for cam in cams
+                        for i, c in enumerate(model.task.constraints)}
+            n_ep = int(ep.length)
+            for fi, fr in enumerate(od.ds.frames(int(ep.index))):
+                if max_frames is not None and fi >= max_frames:
+                    break
+                for cam in cams:
+                    img = np.asarray(fr.images[cam])
+                    feats = model.features(img)
+                    sels: list[Selection] = model.select_features(feats, cam)
+                    for i, (c, s) in enumerate(zip(model.task.constraints, sels, strict=True)):
+                        picks = {
+                            "covgs": s.pixels[0] if len(s.inst) else np.full((s.inst.shape[1], 2),
+                                                                              np.nan),
+                            "random": random_selection(c, feats, rng, model.cfg.min_line_length),
+                            "hand_tracking": trackers[(cam, i)].step(img, feats, fr.truth, cam),
+                        }
+                        for m, px in picks.items():
+                            r = res[(m, cam, c.kind)]
+                            r.correct.append(correct(c, px, fr.truth, cam, Ks[cam]))
+                            r.norms.append(float(np.linalg.norm(c.error(px)))
+                                           if np.isfinite(px).all() else float("nan"))
+                        r = res[("covgs", cam, c.kind)]
+                        r.z0.append(float(s.z[0, 0]) if len(s.inst) else float("nan"))
+                    if (keep_frames and hammer not in examples and cam == cams[0]
+                            and fi == min(n_ep // 2, (max_frames or n_ep) - 1)):
+                        examples[hammer] = {"image": img, "selections": [
+                            (c.kind, s.pixels[0] if len(s.inst) else None,
+                             bool(res[("covgs", cam, c.kind)].correct[-1]))
+                            for c, s in zip(model.task.constraints, sels, strict=True)]}
+            per_video += list(res.values())
+            names.append(f"{od.name}#{ep.index}")
+            if log:
+                log(f"evaluated {od.name} episode {ep.index} ({hammer})")
+    return {"results": summarise(per_video), "videos": names, "examples": examples,
+            "per_video": per_video}
+
+
+def summarise(per_video: list[VideoResult]) -> list[dict[str, Any]]:
+    groups: dict[tuple[str, str, str], list[VideoResult]] = {}
+    for r in per_video:
+        groups.setdefault((r.method, r.hammer, r.constraint), []).append(r)
+    out = []
+    for (m, h, c), rs in sorted(groups.items()):
+        accs = [float(np.mean(r.correct)) for r in rs if r.correct]
+        cons = [conacc(r.norms) for r in rs if r.norms]
+        cons = [x for x in cons if np.isfinite(x)]
+        out.append({
+            "method": m, "hammer": h, "constraint": c,
+            "acc": float(np.mean(accs)) if accs else float("nan"),
+            "acc_std": float(np.std(accs)) if accs else float("nan"),
+            "conacc": float(np.mean(cons)) if cons else float("nan"),
+            "conacc_std": float(np.std(cons)) if cons else float("nan"),
+            "frames": int(sum(len(r.correct) for r in rs)), "videos": len(rs),
+        })
+    return out
+
+
+# --------------------------------------------------------------------------- report
+
+PAPER = {("A", "point_to_point"): 1.0, ("A", "line_to_line"): 0.954,
+         ("B", "point_to_point"): 0.884, ("B", "line_to_line"): 0.862,
+         ("C", "point_to_point"): 0.972, ("C", "line_to_line"): 0.986,
+         ("D", "point_to_point"): 0.911, ("D", "line_to_line"): 0.867}
+
+
+def report_table(results: list[dict[str, Any]]) -> str:
+    rows = ["| hammer | constraint | method | Acc | ConAcc | frames | paper Acc |",
+            "|---|---|---|---|---|---|---|"]
+    for r in sorted(results, key=lambda r: (r["hammer"], r["constraint"], r["method"])):
+        paper = PAPER.get((r["hammer"], r["constraint"]))
+        rows.append(
+            f"| {r['hammer']} | {r['constraint']} | {r['method']} | "
+            f"{100 * r['acc']:.1f}% ± {100 * r['acc_std']:.1f} | "
+            f"{r['conacc']:.2f} ± {r['conacc_std']:.2f} | {r['frames']} | "
+            f"{'' if paper is None or r['method'] != 'covgs' else f'{100 * paper:.1f}%'} |")
+    return "\n".join(rows)
+
+
+def write_report(ev: dict[str, Any], json_path: Path, model_info: dict[str, Any]) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stem = json_path.with_suffix("")
+    lines = [f"# Selection evaluation ({model_info.get('model_id', '?')})", "",
+             report_table(ev["results"]), ""]
+    for hammer, ex in sorted(ev["examples"].items()):
+        img = ex["image"][..., ::-1].copy()
+        for kind, px, ok in ex["selections"]:
+            if px is None:
+                continue
+            col = (0, 200, 0) if ok else (0, 0, 255)
+            pts = [tuple(int(round(v)) for v in p) for p in px]
+            if kind == "point_to_point":
+                for p in pts:
+                    cv2.circle(img, p, 5, col, 2)
+                cv2.line(img, pts[0], pts[1], col, 1)
+            else:
+                for a, b in ((0, 1), (2, 3)) if len(pts) == 4 else ((1, 2),):
+                    cv2.line(img, pts[a], pts[b], (255, 200, 0) if ok else (0, 0, 255), 2)
+                    cv2.circle(img, pts[a], 3, col, -1)
+                    cv2.circle(img, pts[b], 3, col, -1)
+        pic = Path(f"{stem}_hammer_{hammer}.png")
+        cv2.imwrite(str(pic), img)
+        lines.append(f"![selection on hammer {hammer}]({pic.name})")
+    # figure 9: the first component of z of the point-to-point selection over 16 time steps
+    per = [r for r in ev["per_video"] if r.method == "covgs" and r.constraint == "point_to_point"]
+    hammers = sorted({r.hammer for r in per})
+    if hammers:
+        grid = np.full((len(hammers), 16), np.nan)
+        for i, h in enumerate(hammers):
+            r = next(r for r in per if r.hammer == h)
+            z = np.asarray(r.z0)
+            if len(z):
+                grid[i] = z[np.linspace(0, len(z) - 1, 16).astype(int)]
+        fig, ax = plt.subplots(figsize=(7, 0.6 * len(hammers) + 1))
+        im = ax.imshow(grid, aspect="auto", cmap="viridis")
+        ax.set_yticks(range(len(hammers)), hammers)
+        ax.set_xlabel("time step")
+        ax.set_title("z[0] of the selected point-to-point graph")
+        fig.colorbar(im)
+        fig.tight_layout()
+        hp = Path(f"{stem}_z_heatmap.png")
+        fig.savefig(hp, dpi=90)
+        plt.close(fig)
+        lines.append(f"![z heat map]({hp.name})")
+    rp = Path(f"{stem}.md")
+    rp.write_text("\n".join(lines) + "\n")
+    return rp
+
+
+def selection_main(argv: list[str] | None = None, prog: str = "covgs eval selection") -> int:
+    ap = argparse.ArgumentParser(prog=prog, description="Acc / ConAcc of constraint selection "
+                                 "on robot videos, against a random selector and hand tracking")
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--videos", nargs="+", required=True, help="dataset folders")
+    ap.add_argument("--json", required=True, help="output JSON (the report is written beside)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(a.threads)
+    try:
+        model = load_model(a.model)
+    except (OSError, ValueError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
+    try:
+        ev = evaluate_selection(model, list(a.videos), a.seed, a.max_frames,
+                                log=lambda s: print(s, file=sys.stderr))
+    except ValueError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
+    out = Path(a.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"results": ev["results"], "videos": ev["videos"],
+                               "model": model.info.get("model_id"),
+                               "model_path": str(a.model)}, indent=2))
+    rp = write_report(ev, out, model.info)
+    print(report_table(ev["results"]))
+    print(f"wrote {out} and {rp}")
+    return 0

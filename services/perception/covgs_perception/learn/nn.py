@@ -1,0 +1,334 @@
+"""The learnable parts of a task function T_k = (E_k, U_k), plus the part scorers for pruning.
+
+Pipeline for one image with N features and one constraint kind k::
+
+    h0_i   = NodeEncoder(patch_i, orb_i, y_i)                      (N, H)
+    s_i^r  = node score of feature i in role r (tool, target)      (N, 2)
+    s_l^r  = line score of a line l = {a, b} in role r             (L,)
+    z      = E_k(instance)  (GRU message passing, group readout)   (K, d)
+    b      = U_k(z) + sum of the instance's part scores            (K,)
+    w      = softmax(b) over the frame's instances                 (K,)
+
+The part scores are a summand of b, so the gradient that trains b also trains them to rank the
+parts that take part in good instances; at run time they prune (top-M nodes per role, then
+top-L lines per role) before the graph encoder runs on the few remaining instances.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from covgs_perception.learn import graphs
+from covgs_perception.learn.graphs import GraphStructure
+
+
+class NodeEncoder(nn.Module):
+    """Node inputs from the feature's patch, ORB descriptor and coordinates.
+
+    .. math::
+        h^0_i = \\mathrm{MLP}\\big([\\,\\mathrm{CNN}(P_i);\\; W_d\\, x^{orb}_i;\\; y_i\\,]\\big)
+
+    with ``P_i`` the RGB patch (scaled to [-0.5, 0.5]), ``x^orb`` the 256 descriptor bits in
+    {-1, 1} and ``y_i`` the coordinates normalised to [-1, 1].
+
+    Shapes:
+        patches (N, P, P, 3) uint8, bits (N, 256), coords (N, 2) -> (N, H)
+    """
+
+    def __init__(self, hidden: int, use_desc: bool = True, use_coords: bool = True) -> None:
+        super().__init__()
+        self.use_desc, self.use_coords = use_desc, use_coords
+        self.cnn = nn.Sequential(
+            nn.Conv2d(3, 16, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(32, 32, 3, stride=1, padding=1), nn.ReLU(),
+        )
+        self.desc = nn.Linear(256, 32) if use_desc else None
+        width = 32 + 32 + (32 if use_desc else 0) + (2 if use_coords else 0)
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
+
+    def forward(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor
+                ) -> torch.Tensor:
+        x = patches.permute(0, 3, 1, 2).float() / 255.0 - 0.5
+        f = self.cnn(x)
+        # mean keeps the patch's overall colour, max its strongest local structure
+        parts = [f.mean(dim=(2, 3)), f.amax(dim=(2, 3))]
+        if self.desc is not None:
+            parts.append(self.desc(bits))
+        if self.use_coords:
+            parts.append(coords)
+        return self.mlp(torch.cat(parts, dim=-1))
+
+
+class MessagePassing(nn.Module):
+    """One GRU message-passing step on a batch of instances of one fixed structure.
+
+    .. math::
+        m_{v \\to w} = \\mathrm{MLP}([h_v; h_w; a_{vw}; \\mathbb{1}_{type(vw)}]), \\qquad
+        h'_w = \\mathrm{GRU}\\Big(\\tfrac{1}{|\\mathcal{N}(w)|}\\sum_{v \\to w} m_{v \\to w},\\; h_w\\Big)
+
+    ``a_vw = (y_w - y_v, |y_w - y_v|)`` in normalised coordinates: the geometry of the edge.
+    Relabelling interchangeable nodes permutes edges onto edges of the same type with the
+    attributes recomputed for the new endpoints, so the step is permutation-equivariant.
+
+    Shapes:
+        h (B, k, H), edge_attr (B, E, 3) -> (B, k, H)
+    """
+
+    src: torch.Tensor
+    dst: torch.Tensor
+    etype: torch.Tensor
+    agg: torch.Tensor
+
+    def __init__(self, struct: GraphStructure, hidden: int) -> None:
+        super().__init__()
+        e = torch.as_tensor(struct.edges)
+        self.register_buffer("src", e[:, 0].clone(), persistent=False)
+        self.register_buffer("dst", e[:, 1].clone(), persistent=False)
+        onehot = torch.nn.functional.one_hot(e[:, 2], 2).float()
+        self.register_buffer("etype", onehot, persistent=False)
+        agg = torch.zeros(struct.n_nodes, len(e))
+        agg[e[:, 1], torch.arange(len(e))] = 1.0
+        agg = agg / agg.sum(1, keepdim=True).clamp(min=1.0)
+        self.register_buffer("agg", agg, persistent=False)  # (k, E) mean over incoming edges
+        self.msg = nn.Sequential(nn.Linear(2 * hidden + 3 + 2, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, hidden))
+        self.gru = nn.GRUCell(hidden, hidden)
+
+    def message(self, h_src: torch.Tensor, h_dst: torch.Tensor, edge_attr: torch.Tensor
+                ) -> torch.Tensor:
+        etype = self.etype.expand(h_src.shape[0], -1, -1)
+        return self.msg(torch.cat([h_src, h_dst, edge_attr, etype], dim=-1))
+
+    def aggregate(self, m: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("ke,beh->bkh", self.agg, m)
+
+    def update(self, h: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        b, k, hid = h.shape
+        return self.gru(a.reshape(b * k, hid), h.reshape(b * k, hid)).reshape(b, k, hid)
+
+    def forward(self, h: torch.Tensor, edge_attr: torch.Tensor) -> torch.Tensor:
+        m = self.message(h[:, self.src], h[:, self.dst], edge_attr)
+        return self.update(h, self.aggregate(m))
+
+
+def edge_attributes(struct: GraphStructure, coords: torch.Tensor) -> torch.Tensor:
+    """``(dy, |dy|)`` per directed edge. coords (B, k, 2) -> (B, E, 3)."""
+    e = torch.as_tensor(struct.edges)
+    d = coords[:, e[:, 1]] - coords[:, e[:, 0]]
+    return torch.cat([d, d.norm(dim=-1, keepdim=True)], dim=-1)
+
+
+class GraphEncoder(nn.Module):
+    """E_k: T shared-weight GRU message-passing steps, then a readout invariant to reordering
+    the interchangeable nodes of each primitive.
+
+    .. math::
+        h^0_w \\leftarrow h^0_w + \\rho_{role(w)}, \\quad h^{t+1} = \\mathrm{MP}(h^t), \\quad
+        z = \\mathrm{MLP}\\big([\\,\\mathrm{mean}_{g_1} h^T; \\max_{g_1} h^T;
+        \\mathrm{mean}_{g_2} h^T; \\max_{g_2} h^T\\,]\\big)
+
+    with ``g_1`` the tool group and ``g_2`` the target group (tool and target are *not*
+    interchangeable, so they are concatenated in that order; within a group mean and max are
+    symmetric functions).
+
+    Shapes:
+        h0 (B, k, H), coords (B, k, 2) -> z (B, d)
+    """
+
+    roles: torch.Tensor
+
+    def __init__(self, struct: GraphStructure, hidden: int, z_dim: int, steps: int) -> None:
+        super().__init__()
+        self.struct = struct
+        self.z_dim = z_dim
+        self.steps = steps
+        self.role = nn.Embedding(2, hidden)
+        self.register_buffer("roles", torch.as_tensor(struct.roles), persistent=False)
+        self.mp = MessagePassing(struct, hidden)
+        self.readout = nn.Sequential(nn.Linear(4 * hidden, hidden), nn.ReLU(),
+                                     nn.Linear(hidden, z_dim))
+
+    def forward(self, h0: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+        h = h0 + self.role(self.roles)[None]
+        ea = edge_attributes(self.struct, coords)
+        for _ in range(self.steps):
+            h = self.mp(h, ea)
+        pooled = []
+        for g in self.struct.groups:
+            hg = h[:, list(g)]
+            pooled += [hg.mean(dim=1), hg.amax(dim=1)]
+        return self.readout(torch.cat(pooled, dim=-1))
+
+
+class Selector(nn.Module):
+    """U_k: the task relevance score of an instance, ``b = MLP(z)``. z (B, d) -> (B,)."""
+
+    def __init__(self, z_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(z_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.mlp(z).squeeze(-1)
+
+
+class LineScorer(nn.Module):
+    """Score of a line primitive {a, b} in each role, symmetric in a and b.
+
+    .. math::
+        s^r_{ab} = s^r_a + s^r_b + \\mathrm{MLP}_r([h_a + h_b; h_a \\odot h_b; |dy|;
+        \\cos 2\\theta; \\sin 2\\theta])
+
+    (the doubled angle of the direction ``dy`` is the same for both listings of the line).
+
+    Shapes:
+        h0 (N, H), coords (N, 2), node_scores (N, 2), lines (L, 2) -> (L, 2)
+    """
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(2 * hidden + 3, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, 2))
+
+    def forward(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
+                lines: torch.Tensor) -> torch.Tensor:
+        ha, hb = h0[lines[:, 0]], h0[lines[:, 1]]
+        d = coords[lines[:, 1]] - coords[lines[:, 0]]
+        length = d.norm(dim=-1, keepdim=True)
+        ang = torch.atan2(d[:, 1:], d[:, :1])
+        geo = torch.cat([length, torch.cos(2 * ang), torch.sin(2 * ang)], dim=-1)
+        pair = self.mlp(torch.cat([ha + hb, ha * hb, geo], dim=-1))
+        return node_scores[lines[:, 0]] + node_scores[lines[:, 1]] + pair
+
+
+@dataclass
+class Candidates:
+    """The instances built for one image and what their part scores are.
+
+    Attributes:
+        inst: (K, k) feature indices in node order.
+        part: (K,) the sum of the instance's part scores (a tensor, differentiable).
+    """
+
+    inst: np.ndarray
+    part: torch.Tensor
+
+
+@dataclass
+class PruneSizes:
+    """How many parts survive each pruning level (per role)."""
+
+    nodes: int = 24  # top-M nodes per role
+    lines: int = 32  # top-L lines per role (line kinds only)
+    min_line_length: float = 12.0  # pixels
+    explore_nodes: int = 0  # training: random extra nodes per role
+    explore_lines: int = 0  # training: random extra lines per role
+
+
+class TaskFunction(nn.Module):
+    """T_k = (E_k, U_k) for one constraint, with its node encoder and part scorers.
+
+    Shapes (one image):
+        patches (N, P, P, 3) uint8, bits (N, 256), coords (N, 2) normalised, xy (N, 2) pixels
+    """
+
+    def __init__(self, kind: str, hidden: int = 32, z_dim: int = 16, steps: int = 2,
+                 use_desc: bool = True, use_coords: bool = True) -> None:
+        super().__init__()
+        self.kind = kind
+        self.struct = graphs.structure(kind)
+        self.nodes = NodeEncoder(hidden, use_desc, use_coords)
+        self.node_head = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 2))
+        self.line_head = LineScorer(hidden) if any(len(g) == 2 for g in self.struct.groups) \
+            else None
+        self.encoder = GraphEncoder(self.struct, hidden, z_dim, steps)
+        self.selector = Selector(z_dim, hidden)
+
+    def node_inputs(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> h0 (N, H), node scores (N, 2) (tool role, target role)."""
+        h0 = self.nodes(patches, bits, coords)
+        return h0, self.node_head(h0)
+
+    def candidates(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
+                   xy: np.ndarray, sizes: PruneSizes, rng: np.random.Generator | None = None
+                   ) -> Candidates:
+        """Pruned instances: the top nodes of each role, then the top lines among them.
+
+        With ``sizes.nodes >= N`` and ``sizes.lines`` at least the number of lines this equals
+        the exhaustive enumeration (same instances, same order of roles).
+        """
+        n = h0.shape[0]
+        s = node_scores.detach().cpu().numpy()
+        per_role: list[tuple[np.ndarray, torch.Tensor]] = []
+        for r, g in enumerate(self.struct.groups):
+            top = _top(s[:, r], sizes.nodes)
+            if rng is not None and sizes.explore_nodes > 0:
+                top = np.union1d(top, rng.choice(n, min(n, sizes.explore_nodes), replace=False))
+            if len(g) == 1:
+                per_role.append((np.sort(top)[:, None], node_scores[np.sort(top), r]))
+                continue
+            assert self.line_head is not None
+            lines = graphs.lines_among(top, xy, sizes.min_line_length)
+            if len(lines) == 0:
+                per_role.append((lines, node_scores.new_zeros(0)))
+                continue
+            ls = self.line_head(h0, coords, node_scores, torch.as_tensor(lines))[:, r]
+            keep = _top(ls.detach().cpu().numpy(), sizes.lines)
+            if rng is not None and sizes.explore_lines > 0:
+                keep = np.union1d(keep, rng.choice(len(lines), min(len(lines),
+                                                                   sizes.explore_lines),
+                                                   replace=False))
+            keep = np.sort(keep)
+            per_role.append((lines[keep], ls[keep]))
+        (pa, sa), (pb, sb) = per_role
+        inst, pair = _combine(pa, pb)
+        part = sa[torch.as_tensor(pair[:, 0])] + sb[torch.as_tensor(pair[:, 1])]
+        return Candidates(inst, part)
+
+    def exhaustive(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
+                   xy: np.ndarray, min_line_length: float) -> Candidates:
+        """Every instance of the frame (N^2, N^3 or N^4 of them), scored part by part without
+        any pruning: the reference the pruned path is tested against (small N only)."""
+        inst = graphs.exhaustive_instances(self.kind, h0.shape[0], xy, min_line_length)
+        part = node_scores.new_zeros(len(inst))
+        for r, g in enumerate(self.struct.groups):
+            if len(g) == 1:
+                part = part + node_scores[torch.as_tensor(inst[:, g[0]]), r]
+            else:
+                assert self.line_head is not None
+                lines = np.sort(inst[:, list(g)], axis=1)
+                part = part + self.line_head(h0, coords, node_scores, torch.as_tensor(lines))[:, r]
+        return Candidates(inst, part)
+
+    def score(self, h0: torch.Tensor, coords: torch.Tensor, cand: Candidates
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> relevance b (K,) and embeddings z (K, d) of the candidate instances."""
+        if len(cand.inst) == 0:
+            return h0.new_zeros(0), h0.new_zeros(0, self.encoder.z_dim)
+        idx = torch.as_tensor(cand.inst)
+        z = self.encoder(h0[idx], coords[idx])
+        return self.selector(z) + cand.part, z
+
+
+def _top(scores: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k largest scores (all when k >= len); ties broken by index."""
+    if k >= len(scores):
+        return np.arange(len(scores))
+    return np.sort(np.argpartition(-scores, k - 1)[:k]).astype(np.int64)
+
+
+def _combine(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tool parts x target parts sharing no feature -> (K, k) instances, (K, 2) part indices."""
+    ga, gb = np.meshgrid(np.arange(len(pa)), np.arange(len(pb)), indexing="ij")
+    ia, ib = ga.reshape(-1), gb.reshape(-1)
+    a, b = pa[ia], pb[ib]
+    keep = np.ones(len(ia), bool)
+    for i in range(a.shape[1]):
+        for j in range(b.shape[1]):
+            keep &= a[:, i] != b[:, j]
+    return np.concatenate([a, b], axis=1)[keep].astype(np.int64), np.stack([ia, ib], -1)[keep]

@@ -1,0 +1,452 @@
+"""Training of a task model: CoVGS-IL (Algorithm 1 of the paper).
+
+Cycle of ``n1 + n2`` steps, repeated until ``steps``:
+
+1. ``n1`` steps of the frame-order objective (VGS-IL, :func:`objectives.order_loss`, with the
+   consistency term) on the model ``theta``;
+2. copy ``theta`` to the clone ``theta_sim``; ``n2`` steps of the similarity objective across
+   objects (:func:`objectives.similarity_loss`) on the clone;
+3. momentum blend ``theta <- beta * theta + (1 - beta) * theta_sim``.
+
+Each step also trains the part scorers on their own: the same order objective on the
+distribution ``softmax(part scores)`` over the step's candidates, so that the scores the
+run-time pruning ranks by are good without the graph encoder's help.
+
+Candidates in training are the pruned instances plus random exploration nodes and lines, so
+that instances the current scorers rank low are still seen (and the N^4 enumeration never
+happens). Deterministic for a seed: every random draw comes from one numpy generator whose
+state the checkpoints keep.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from covgs_shared.task import ConstraintSpec, TaskSpec, load_task
+
+from covgs_perception.learn import data, objectives
+from covgs_perception.learn.features import desc_bits
+from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions, new_info
+from covgs_perception.learn.nn import PruneSizes, TaskFunction
+
+
+class TrainingStopped(Exception):
+    """Raised by :func:`train` when ``callbacks.should_stop()`` said so (checkpoint saved)."""
+
+
+@dataclass
+class TrainCallbacks:
+    on_progress: Callable[[int, int], None] | None = None
+    on_metric: Callable[[str, float, int], None] | None = None
+    on_log: Callable[[str], None] | None = None
+    should_stop: Callable[[], bool] | None = None
+
+
+@dataclass
+class TrainResult:
+    model_path: Path
+    metrics: dict[str, float]
+    steps: int
+    seconds: float
+    curves_path: Path | None = None
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (stored in the model file)."""
+
+    task: str = "hammering"
+    seed: int = 0
+    steps: int = 1500  # optimisation steps in all, order and similarity steps together
+    n1: int = 20  # order steps per cycle
+    n2: int = 5  # similarity steps per cycle (on the clone)
+    beta: float = 0.9  # momentum blend theta <- beta theta + (1 - beta) theta_sim
+    alpha: float = 0.997  # demonstrator's confidence
+    tau: float = 0.05  # temperature of the orderness comparison
+    lr: float = 2e-3
+    sim_lr: float = 1e-3
+    weight_decay: float = 1e-5
+    batch_frames: int = 8  # order steps: frames per step (pairs of neighbours)
+    sim_batch_frames: int = 8  # similarity steps: frames per step, across objects
+    max_keypoints: int = 96  # per training frame
+    patch_size: int = 16
+    frame_stride: int = 2
+    track_delta: int = 2
+    hidden: int = 32
+    z_dim: int = 16
+    mp_steps: int = 2
+    use_desc: bool = True
+    use_coords: bool = True
+    train_nodes: int = 12
+    explore_nodes: int = 12
+    train_lines: int = 12
+    explore_lines: int = 12
+    run_keypoints: int = 200
+    run_nodes: int = 24
+    run_lines: int = 32
+    min_line_length: float = 12.0
+    target_temp: float = 0.1  # T of the selection's free energy (objectives.order_loss)
+    goal_margin: float = 1.0  # end errors under this many error scales count as met
+    lambda_goal: float = 1.0
+    lambda_rest: float = 0.5
+    lambda_cons: float = 0.1
+    lambda_part: float = 1.0
+    lambda_var: float = 1.0
+    grad_clip: float = 5.0
+    checkpoint_every: int = 100
+    threads: int = 1  # torch threads: 2 threads on 2 shared busy cores run 10x slower
+    cache_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise ValueError(f"TrainConfig.{name} {what} (got {getattr(self, name)!r})")
+
+        for name in ("steps", "n1", "batch_frames", "sim_batch_frames", "max_keypoints",
+                     "frame_stride", "track_delta", "hidden", "z_dim", "mp_steps",
+                     "train_nodes", "train_lines", "run_keypoints", "run_nodes", "run_lines",
+                     "checkpoint_every", "threads"):
+            need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
+                 "must be an integer >= 1")
+        for name in ("n2", "explore_nodes", "explore_lines", "seed"):
+            need(isinstance(getattr(self, name), int) and getattr(self, name) >= 0, name,
+                 "must be an integer >= 0")
+        need(0.0 < self.beta < 1.0, "beta", "must be in (0, 1)")
+        need(0.5 <= self.alpha <= 1.0, "alpha", "must be in [0.5, 1]")
+        for name in ("tau", "lr", "sim_lr", "grad_clip", "min_line_length", "target_temp"):
+            need(getattr(self, name) > 0, name, "must be positive")
+        for name in ("weight_decay", "goal_margin", "lambda_goal", "lambda_rest", "lambda_cons",
+                     "lambda_part", "lambda_var"):
+            need(getattr(self, name) >= 0, name, "must be >= 0")
+        need(self.patch_size >= 4 and self.patch_size % 2 == 0, "patch_size",
+             "must be even and >= 4")
+        need(self.batch_frames % 2 == 0, "batch_frames", "must be even (pairs of neighbours)")
+        need(self.run_keypoints >= self.run_nodes, "run_keypoints", "must be >= run_nodes")
+        need(isinstance(self.task, str) and bool(self.task), "task", "must name a task")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig keys: {', '.join(unknown)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def model_config(self) -> ModelConfig:
+        return ModelConfig(
+            hidden=self.hidden, z_dim=self.z_dim, mp_steps=self.mp_steps,
+            patch_size=self.patch_size, use_desc=self.use_desc, use_coords=self.use_coords,
+            run_keypoints=self.run_keypoints, run_nodes=self.run_nodes, run_lines=self.run_lines,
+            min_line_length=self.min_line_length)
+
+    def prep_config(self) -> data.PrepConfig:
+        return data.PrepConfig(self.max_keypoints, self.patch_size, self.frame_stride,
+                               self.track_delta)
+
+
+# --------------------------------------------------------------------------- batches
+
+@dataclass
+class _FrameRef:
+    video: int
+    t: int
+
+
+@dataclass
+class _Pool:
+    """Every usable training frame, and which videos show which object."""
+
+    videos: list[data.PreparedVideo]
+    refs: list[_FrameRef] = field(default_factory=list)
+    by_object: dict[str, list[int]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for vi, v in enumerate(self.videos):
+            for t in range(v.n_frames - 1):  # a frame with a next kept frame for consistency
+                if v.count[t] >= 4 and v.count[t + 1] >= 4:
+                    self.by_object.setdefault(v.hammer, []).append(len(self.refs))
+                    self.refs.append(_FrameRef(vi, t))
+        if not self.refs:
+            raise ValueError("no usable training frames (every frame has fewer than 4 features)")
+
+
+def _frame_inputs(v: data.PreparedVideo, t: int) -> dict[str, Any]:
+    c = int(v.count[t])
+    xy = v.xy[t, :c]
+    w, h = v.size
+    coords = (xy / np.array([w, h], np.float32) * 2.0 - 1.0).astype(np.float32)
+    return {
+        "patches": torch.from_numpy(np.ascontiguousarray(v.patches[t, :c])),
+        "bits": torch.from_numpy(desc_bits(v.desc[t, :c])),
+        "coords": torch.from_numpy(coords), "xy": xy.astype(np.float64),
+        "xy_next": v.xy_next[t, :c].astype(np.float64), "ok_next": v.ok_next[t, :c],
+        "xy_final": v.xy_final[t, :c].astype(np.float64), "ok_final": v.ok_final[t, :c],
+        "size": v.size,
+    }
+
+
+def _run_frame(fn: TaskFunction, spec: ConstraintSpec, fr: dict[str, Any], sizes: PruneSizes,
+               rng: np.random.Generator, w: objectives.OrderWeights, with_signals: bool = True,
+               goal_margin: float = 1.0) -> dict[str, Any] | None:
+    h0, ns = fn.node_inputs(fr["patches"], fr["bits"], fr["coords"])
+    cand = fn.candidates(h0, fr["coords"], ns, fr["xy"], sizes, rng)
+    if len(cand.inst) < 2:
+        return None
+    b, z = fn.score(h0, fr["coords"], cand)
+    out: dict[str, Any] = {"b": b, "z": z, "zbar": objectives.expected_embedding(b, z)}
+    if with_signals:
+        sig = objectives.instance_signals(
+            spec, fn.struct.groups[1], cand.inst, fr["xy"], fr["xy_next"], fr["ok_next"],
+            fr["xy_final"], fr["ok_final"], fr["size"], goal_margin)
+        if not objectives.informative(sig, w.tau):
+            return None
+        out["full"] = objectives.order_loss(b, sig, w)
+        out["part"] = objectives.order_loss(cand.part, sig, w)
+        top = int(torch.argmax(b))
+        out["top_goal"] = float(sig.goal[top])
+    return out
+
+
+# --------------------------------------------------------------------------- the run
+
+def _log(cb: TrainCallbacks | None, line: str) -> None:
+    if cb and cb.on_log:
+        cb.on_log(line)
+
+
+def _blend(model: torch.nn.Module, sim: torch.nn.Module, beta: float) -> None:
+    with torch.no_grad():
+        for p, q in zip(model.parameters(), sim.parameters(), strict=True):
+            p.mul_(beta).add_(q, alpha=1.0 - beta)
+
+
+def train(config: TrainConfig, datasets: list[Any], out: str | Path,
+          callbacks: TrainCallbacks | None = None, checkpoint: str | Path | None = None,
+          resume: bool = False) -> TrainResult:
+    """Train the task's functions on demonstration datasets and write the model to ``out``.
+
+    ``datasets`` are dataset folders (or open dataset objects). With ``checkpoint`` the state
+    is saved there every ``checkpoint_every`` steps and when stopped; ``resume=True`` continues
+    from it (same result as an uninterrupted run).
+    """
+    config.validate()
+    t_start = time.monotonic()
+    out = Path(out)
+    cb = callbacks
+    torch.set_num_threads(config.threads)
+    task: TaskSpec = load_task(config.task)
+    opened = [data.open_dataset(d) for d in datasets]
+    if not opened:
+        raise ValueError("train needs at least one dataset")
+    videos: list[data.PreparedVideo] = []
+    for i, od in enumerate(opened):
+        videos += data.prepare_dataset(od, i, config.prep_config(), config.cache_dir,
+                                       log=(cb.on_log if cb else None))
+    pool = _Pool(videos)
+    n_obj = len(pool.by_object)
+    _log(cb, f"{len(pool.refs)} training frames from {len(videos)} videos, "
+             f"objects {sorted(pool.by_object)}; data ready in {time.monotonic() - t_start:.1f}s")
+
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    mcfg = config.model_config()
+    fns = build_functions(task, mcfg)
+    sim_fns = copy.deepcopy(fns)
+    opt = torch.optim.Adam(fns.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    opt_sim = torch.optim.Adam(sim_fns.parameters(), lr=config.sim_lr)
+    sizes = PruneSizes(config.train_nodes, config.train_lines, config.min_line_length,
+                       config.explore_nodes, config.explore_lines)
+    ow = objectives.OrderWeights(config.alpha, config.tau, config.lambda_goal, config.lambda_rest,
+                                 config.target_temp)
+    history: dict[str, list[tuple[int, float]]] = {}
+    step0 = 0
+    ckpt = Path(checkpoint) if checkpoint is not None else None
+    if resume and ckpt is not None and ckpt.exists():
+        st = torch.load(ckpt, map_location="cpu", weights_only=False)
+        if st["config"] != config.to_dict():
+            raise ValueError(f"checkpoint {ckpt} was written with another configuration")
+        fns.load_state_dict(st["fns"])
+        sim_fns.load_state_dict(st["sim_fns"])
+        opt.load_state_dict(st["opt"])
+        opt_sim.load_state_dict(st["opt_sim"])
+        rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+        history = st["history"]
+        step0 = int(st["step"])
+        _log(cb, f"resumed from {ckpt} at step {step0}")
+
+    def save_ckpt(step: int) -> None:
+        if ckpt is None:
+            return
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        tmp = ckpt.with_suffix(ckpt.suffix + ".tmp")
+        torch.save({"config": config.to_dict(), "fns": fns.state_dict(),
+                    "sim_fns": sim_fns.state_dict(), "opt": opt.state_dict(),
+                    "opt_sim": opt_sim.state_dict(), "rng": rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(), "history": history, "step": step}, tmp)
+        tmp.replace(ckpt)
+
+    def metric(key: str, value: float, step: int) -> None:
+        history.setdefault(key, []).append((step, float(value)))
+        if cb and cb.on_metric:
+            cb.on_metric(key, float(value), step)
+
+    cycle = config.n1 + config.n2
+    for step in range(step0, config.steps):
+        if cb and cb.should_stop and cb.should_stop():
+            save_ckpt(step)
+            raise TrainingStopped(f"stopped at step {step}")
+        pos = step % cycle
+        if pos < config.n1 or n_obj < 2:
+            terms = _order_step(fns, task, pool, config, sizes, ow, rng, opt)
+        else:
+            if pos == config.n1:
+                sim_fns.load_state_dict(fns.state_dict())
+            terms = _sim_step(sim_fns, task, pool, config, sizes, ow, rng, opt_sim)
+            if pos == cycle - 1:
+                _blend(fns, sim_fns, config.beta)
+        for k, v in terms.items():
+            metric(k, v, step)
+        if cb and cb.on_progress:
+            cb.on_progress(step + 1, config.steps)
+        if (step + 1) % config.checkpoint_every == 0:
+            save_ckpt(step + 1)
+
+    metrics = _final_metrics(history)
+    metrics["train_seconds"] = time.monotonic() - t_start
+    info = new_info({"config": config.to_dict(), "datasets": [o.hash for o in opened],
+                     "dataset_names": [o.name for o in opened], "metrics": metrics,
+                     "objects": sorted(pool.by_object)})
+    model = TaskModel(task, mcfg, fns, info)
+    model.save(out)
+    curves = _write_curves(history, out)
+    if ckpt is not None:
+        save_ckpt(config.steps)
+    _log(cb, f"wrote {out} in {metrics['train_seconds']:.0f}s")
+    return TrainResult(out, metrics, config.steps, metrics["train_seconds"], curves)
+
+
+def _order_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: TrainConfig,
+                sizes: PruneSizes, ow: objectives.OrderWeights, rng: np.random.Generator,
+                opt: torch.optim.Optimizer) -> dict[str, float]:
+    fns.train()
+    refs = rng.choice(len(pool.refs), config.batch_frames // 2, replace=len(pool.refs) <
+                      config.batch_frames // 2)
+    loss = torch.zeros(())
+    acc: dict[str, list[float]] = {}
+    for ri in refs:
+        ref = pool.refs[int(ri)]
+        v = pool.videos[ref.video]
+        pair = [_frame_inputs(v, ref.t), _frame_inputs(v, ref.t + 1)]
+        for c, fn in zip(task.constraints, fns, strict=True):
+            outs = [_run_frame(fn, c, fr, sizes, rng, ow, True, config.goal_margin)
+                    for fr in pair]
+            for o in outs:
+                if o is None:
+                    continue
+                loss = loss + o["full"]["total"] + config.lambda_part * o["part"]["total"]
+                for k in ("order", "goal", "rest", "expected"):
+                    acc.setdefault(f"{c.kind}/{k}", []).append(float(o["full"][k].detach()))
+                acc.setdefault(f"{c.kind}/part_goal", []).append(float(o["part"]["goal"].detach()))
+                acc.setdefault(f"{c.kind}/top1_goal", []).append(o["top_goal"])
+            if outs[0] is not None and outs[1] is not None:
+                cons = objectives.consistency_loss(outs[0]["zbar"], outs[1]["zbar"])
+                loss = loss + config.lambda_cons * cons
+                acc.setdefault(f"{c.kind}/cons", []).append(float(cons.detach()))
+    loss = loss / config.batch_frames
+    if loss.requires_grad:  # else every frame of the batch was uninformative
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(fns.parameters(), config.grad_clip)
+        opt.step()
+    out = {f"loss/{k}": float(np.mean(v)) for k, v in acc.items()}
+    out["loss/order_total"] = float(loss.detach())
+    return out
+
+
+def _sim_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: TrainConfig,
+              sizes: PruneSizes, ow: objectives.OrderWeights, rng: np.random.Generator,
+              opt: torch.optim.Optimizer) -> dict[str, float]:
+    fns.train()
+    objs = sorted(pool.by_object)
+    picks = []
+    for i in range(config.sim_batch_frames):  # round robin over objects: every pair crosses
+        lst = pool.by_object[objs[i % len(objs)]]
+        picks.append(lst[int(rng.integers(len(lst)))])
+    frames = [(pool.refs[p], pool.videos[pool.refs[p].video]) for p in picks]
+    loss = torch.zeros(())
+    acc: dict[str, list[float]] = {}
+    for c, fn in zip(task.constraints, fns, strict=True):
+        zbars, names, zs = [], [], []
+        for ref, v in frames:
+            o = _run_frame(fn, c, _frame_inputs(v, ref.t), sizes, rng, ow, with_signals=False)
+            if o is None:
+                continue
+            zbars.append(o["zbar"])
+            names.append(v.hammer)
+            zs.append(o["z"][rng.choice(len(o["z"]), min(64, len(o["z"])), replace=False)])
+        if len(zbars) < 2:
+            continue
+        s = objectives.similarity_loss(torch.stack(zbars), names, torch.cat(zs), config.lambda_var)
+        loss = loss + s["total"]
+        acc.setdefault(f"{c.kind}/sim", []).append(float(s["sim"].detach()))
+        acc.setdefault(f"{c.kind}/var", []).append(float(s["var"].detach()))
+    if loss.requires_grad:
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(fns.parameters(), config.grad_clip)
+        opt.step()
+    return {f"loss/{k}": float(np.mean(v)) for k, v in acc.items()}
+
+
+def _final_metrics(history: dict[str, list[tuple[int, float]]]) -> dict[str, float]:
+    """The mean of each curve over its last tenth."""
+    out = {}
+    for k, pts in history.items():
+        vals = [v for _, v in pts]
+        n = max(1, len(vals) // 10)
+        out[k] = float(np.mean(vals[-n:]))
+    return out
+
+
+def _write_curves(history: dict[str, list[tuple[int, float]]], out: Path) -> Path | None:
+    js = out.with_suffix(".curves.json")
+    js.write_text(json.dumps(history))
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    keys = sorted(history)
+    fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.6 * len(keys)), sharex=True)
+    for ax, k in zip(np.atleast_1d(axes), keys, strict=True):
+        s, v = zip(*history[k], strict=True)
+        v_arr = np.array(v)
+        w = max(1, len(v_arr) // 50)
+        ax.plot(s, v_arr, lw=0.5, alpha=0.4)
+        if len(v_arr) > w:
+            ax.plot(s[w - 1:], np.convolve(v_arr, np.ones(w) / w, mode="valid"), lw=1.2)
+        ax.set_ylabel(k.replace("loss/", ""), fontsize=7)
+    np.atleast_1d(axes)[-1].set_xlabel("step")
+    fig.tight_layout()
+    png = out.with_suffix(".curves.png")
+    fig.savefig(png, dpi=80)
+    plt.close(fig)
+    return png

@@ -1,0 +1,84 @@
+"""TrainConfig validation, determinism, stop/resume, and a tiny run that learns."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from covgs_perception.learn.evaluate import evaluate_selection
+from covgs_perception.learn.model import load_model
+from covgs_perception.learn.train import TrainCallbacks, TrainConfig, TrainingStopped, train
+from synth import SynthDataset
+
+SMALL = {"batch_frames": 4, "sim_batch_frames": 4, "max_keypoints": 48, "train_nodes": 8,
+         "explore_nodes": 8, "train_lines": 8, "explore_lines": 8, "run_keypoints": 60,
+         "run_nodes": 12, "run_lines": 16, "n1": 4, "n2": 2}
+
+
+def test_config_validates_and_names_the_field() -> None:
+    with pytest.raises(ValueError, match="beta"):
+        TrainConfig(beta=1.5)
+    with pytest.raises(ValueError, match="batch_frames"):
+        TrainConfig(batch_frames=3)
+    with pytest.raises(ValueError, match="steps"):
+        TrainConfig(steps=0)
+    with pytest.raises(ValueError, match="bogus, nope"):
+        TrainConfig.from_dict({"bogus": 1, "nope": 2})
+    c = TrainConfig.from_dict({"seed": 3, "n1": 7})
+    assert TrainConfig.from_dict(c.to_dict()) == c
+
+
+def _data() -> list[SynthDataset]:
+    return [SynthDataset("A", 2, length=24, seed=1), SynthDataset("B", 2, length=24, seed=2)]
+
+
+def _weights(path: Path) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in load_model(path).functions.parameters()]
+
+
+def test_deterministic_stop_and_resume(tmp_path: Path, cache_dir: str) -> None:
+    cfg = TrainConfig.from_dict({**SMALL, "steps": 8, "checkpoint_every": 3,
+                                 "cache_dir": cache_dir, "seed": 5})
+    a = train(cfg, _data(), tmp_path / "a.pt")
+    b = train(cfg, _data(), tmp_path / "b.pt")
+    for x, y in zip(_weights(a.model_path), _weights(b.model_path), strict=True):
+        torch.testing.assert_close(x, y)
+    calls = {"n": 0}
+
+    def stop() -> bool:
+        calls["n"] += 1
+        return calls["n"] == 6  # stop before step 5
+
+    ck = tmp_path / "c.ckpt"
+    with pytest.raises(TrainingStopped):
+        train(cfg, _data(), tmp_path / "c.pt", TrainCallbacks(should_stop=stop), checkpoint=ck)
+    assert ck.exists() and not (tmp_path / "c.pt").exists()
+    seen: list[int] = []
+    c = train(cfg, _data(), tmp_path / "c.pt",
+              TrainCallbacks(on_progress=lambda s, t: seen.append(s)), checkpoint=ck, resume=True)
+    assert seen[0] == 6 and seen[-1] == 8
+    for x, y in zip(_weights(a.model_path), _weights(c.model_path), strict=True):
+        torch.testing.assert_close(x, y)
+    info = load_model(c.model_path).info
+    assert info["config"]["seed"] == 5 and len(info["datasets"]) == 2 and info["metrics"]
+
+
+@pytest.mark.slow
+def test_tiny_training_lowers_the_objective_and_beats_random(tmp_path: Path,
+                                                              cache_dir: str) -> None:
+    data = [SynthDataset(h, 3, length=32, seed=i) for i, h in enumerate("AB")]
+    cfg = TrainConfig.from_dict({**SMALL, "steps": 90, "cache_dir": cache_dir, "seed": 0})
+    hist: dict[str, list[float]] = {}
+    res = train(cfg, data, tmp_path / "m.pt",
+                TrainCallbacks(on_metric=lambda k, v, s: hist.setdefault(k, []).append(v)))
+    curve = np.array(hist["loss/point_to_point/expected"])
+    assert curve[-15:].mean() < curve[:15].mean()
+    model = load_model(res.model_path)
+    ev = evaluate_selection(model, [SynthDataset(h, 1, length=32, seed=i)
+                                    for i, h in enumerate("AB")], keep_frames=False)
+    acc = {(r["method"], r["hammer"]): r["acc"] for r in ev["results"]
+           if r["constraint"] == "point_to_point"}
+    for h in "AB":
+        assert acc[("covgs", h)] > acc[("random", h)] + 0.2, acc
