@@ -10,6 +10,21 @@ import time
 from covgs_shared.bus import Node, SessionArgs, add_session_args, run_forever
 
 
+def describe_cameras(node: Node) -> list[str] | None:
+    """The robot's cameras from its ``describe`` answer (the bridge contract), if it answers.
+
+    Knowing them up front matters in lockstep: the first frame set is the only one until a
+    command follows it, so it cannot be spent on learning which cameras exist.
+    """
+    from covgs_shared.messages import RobotDescription
+
+    try:
+        answers = node.query(node.keys.describe, RobotDescription, timeout=2.0)
+    except Exception:  # no bridge yet: learn the cameras from the traffic instead
+        return None
+    return [c.name for c in answers[0].cameras] if answers and answers[0].cameras else None
+
+
 def main(argv: list[str] | None = None, prog: str = "covgs perception") -> int:
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
     src = p.add_argument_group("model")
@@ -42,8 +57,9 @@ def main(argv: list[str] | None = None, prog: str = "covgs perception") -> int:
     from covgs_perception.service import PerceptionService, newest_job
 
     node = Node("perception", SessionArgs.from_namespace(ns))
+    cameras = [c for c in ns.cameras.split(",") if c] or describe_cameras(node)
     svc = PerceptionService(
-        node, task=ns.task, cameras=[c for c in ns.cameras.split(",") if c] or None,
+        node, task=ns.task, cameras=cameras,
         overlay=ns.overlay, follow_jobs=not ns.no_follow_jobs, top_p=ns.top_p, token=ns.token,
         trainer_url=ns.trainer_url,
     )

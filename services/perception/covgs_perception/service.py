@@ -83,18 +83,19 @@ class FrameAssembler:
     def add(self, img: Image) -> FrameSet | None:
         with self._lock:
             now = time.monotonic()
+            settling = False
             if not self._fixed:
                 if self._first_seen is None:
                     self._first_seen = now
                 self.cameras.add(img.camera)
-                if now - self._first_seen < self._settle:
-                    return None
+                settling = now - self._first_seen < self._settle
             elif img.camera not in self.cameras:
                 return None
             fs = self._pending.setdefault(img.frame_id, FrameSet(img.frame_id, img.stamp))
             fs.images[img.camera] = img
             fs.stamp = min(fs.stamp, img.stamp)
-            if set(fs.images) >= self.cameras:
+            # while the camera set is still being learned, keep the sets (do not drop them)
+            if not settling and set(fs.images) >= self.cameras:
                 del self._pending[img.frame_id]
                 stale = [k for k in self._pending if k < img.frame_id]
                 for k in stale:
