@@ -82,7 +82,9 @@ class Stages:
 
     def run(self, name: str, argv: list[str], quiet: bool = True, check: bool = True) -> int:
         log = self.logs / f"{name}.log"
-        self.say(f"{name}: {shlex.join(argv[3:] if argv[:3] == covgs()[:3] else argv)}")
+        base = covgs()
+        shown = ["covgs", *argv[len(base):]] if argv[:len(base)] == base else argv
+        self.say(f"{name}: {shlex.join(shown)}")
         t0 = time.monotonic()
         with log.open("w") as f:
             if quiet:
