@@ -8,7 +8,6 @@ it (as a :class:`SessionArgs`, and ``bus_args.to_argv()`` for child processes).
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -19,14 +18,9 @@ from typing import Any
 
 import pytest
 from covgs_shared.bus import SessionArgs, open_session
+from covgs_shared.procs import free_port  # noqa: F401  (tests import it from here)
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def covgs_cmd(*args: str) -> list[str]:

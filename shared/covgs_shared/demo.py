@@ -25,13 +25,15 @@ import json
 import os
 import shlex
 import signal
-import socket
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from covgs_shared.procs import covgs_argv as covgs
+from covgs_shared.procs import free_port
 
 HAMMERS_TRAIN = ("A", "B", "C")
 HAMMERS_ALL = ("A", "B", "C", "D")
@@ -56,16 +58,6 @@ PRESETS = {
     "full": Preset(demos_per_hammer=10, demo_frames=(60, 180), eval_videos=5, eval_frames=(60, 180),
                    trials=10, bc_demos=10, bc_epochs=10, trial_size=(640, 480), hyperparameters={}),
 }
-
-
-def covgs(*args: str) -> list[str]:
-    return [sys.executable, "-u", "-m", "covgs_shared.cli", *args]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Stages:

@@ -30,7 +30,6 @@ after ``grace`` seconds, so nothing is left behind.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import shlex
 import signal
@@ -44,6 +43,8 @@ from pathlib import Path
 from typing import IO, Any
 
 import yaml
+
+from covgs_shared.procs import signal_group
 
 RESTART_POLICIES = ("never", "on-failure", "always")
 READY_MODES = ("alive", "started")
@@ -373,7 +374,7 @@ class Launcher:
             if p is None or p.poll() is not None:
                 continue
             self.say(proc.spec.name, "stopping (SIGINT)", proc.colour)
-            _signal_group(p.pid, signal.SIGINT)
+            signal_group(p.pid, signal.SIGINT)
         deadline = time.monotonic() + self.spec.grace
         for proc in reversed(self.procs):
             p = proc.popen
@@ -384,7 +385,7 @@ class Launcher:
             except subprocess.TimeoutExpired:
                 self.say(proc.spec.name, "did not stop in time (SIGKILL)", proc.colour)
             # the group may hold children even after the leader exited
-            _signal_group(p.pid, signal.SIGKILL)
+            signal_group(p.pid, signal.SIGKILL)
             p.wait()
             if proc.state not in ("exited", "failed"):
                 proc.state = "stopped"
@@ -408,11 +409,6 @@ class Launcher:
             self.stop_all()
             self.print_status()
         return self.exit_code
-
-
-def _signal_group(pid: int, sig: int) -> None:
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(pid, sig)
 
 
 def default_compose() -> Path:

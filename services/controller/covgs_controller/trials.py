@@ -40,13 +40,11 @@ where the controller published none (or a NaN norm).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
 import shlex
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -63,6 +61,7 @@ import numpy as np
 import zenoh
 from covgs_shared.bus import SessionArgs, add_session_args, alive, open_session
 from covgs_shared.messages import ControllerState, GeometricError, JointCommand, Truth
+from covgs_shared.procs import free_port, signal_group
 from covgs_shared.wire import WireError, decode_as
 
 from covgs_controller.metrics import trial_errors
@@ -162,11 +161,11 @@ class Services:
         p = self.procs.pop(name, None)
         if p is None or p.poll() is not None:
             return
-        _signal(p.pid, signal.SIGINT)
+        signal_group(p.pid, signal.SIGINT)
         try:
             p.wait(grace)
         except subprocess.TimeoutExpired:
-            _signal(p.pid, signal.SIGKILL)
+            signal_group(p.pid, signal.SIGKILL)
             p.wait()
 
     def check(self, name: str) -> None:
@@ -183,17 +182,6 @@ class Services:
     def stop_all(self) -> None:
         for name in reversed(list(self.procs)):
             self.stop(name)
-
-
-def _signal(pid: int, sig: int) -> None:
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(pid, sig)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _covgs(*args: str) -> list[str]:
@@ -572,7 +560,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
     own_router = not args.connect
     if own_router:
         # a private deployment: nothing else on the machine sees or disturbs these trials
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
         args = SessionArgs(mode="client", connect=[endpoint], no_multicast_scouting=True,
                            root=args.root or f"trials{uuid.uuid4().hex[:6]}", robot=args.robot)
         services.env["COVGS_ROOT"] = str(args.root)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,13 +35,8 @@ from typing import Any
 import numpy as np
 from covgs_shared.bus import SessionArgs, alive, open_session, query, wait_alive
 from covgs_shared.messages import GeometricError, Image, RobotDescription, Status
+from covgs_shared.procs import free_port
 from covgs_shared.wire import WireError, decode_as
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _cli(*args: str) -> list[str]:
@@ -158,7 +152,7 @@ class Procs:
 
 def run(ns: argparse.Namespace) -> dict[str, Any]:
     root = f"bench{uuid.uuid4().hex[:6]}"
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     args = SessionArgs(mode="client", connect=[endpoint], no_multicast_scouting=True, root=root)
     keys = args.keys()
     session_argv = args.to_argv()

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -21,15 +20,10 @@ from typing import Any
 
 from covgs_shared.bus import SessionArgs, open_session, wait_alive
 from covgs_shared.messages import Image
+from covgs_shared.procs import free_port, stop
 from covgs_shared.wire import decode_as
 
 RESOLUTIONS = [(640, 480), (480, 360), (400, 300), (320, 240), (240, 180), (160, 120)]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _cli(*args: str) -> list[str]:
@@ -90,12 +84,7 @@ def measure(session_args: SessionArgs, env: dict[str, str], width: int, height: 
         for s in subs:
             s.undeclare()
         session.close()
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop(proc)
 
 
 def main(argv: list[str] | None = None, prog: str = "covgs bench sim") -> int:
@@ -106,7 +95,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs bench sim") -> int:
     ap.add_argument("--workers", type=int, default=None, help="render processes of the sim")
     ap.add_argument("--quick", action="store_true", help="only the 640x480 runs")
     ns = ap.parse_args(argv)
-    port = _free_port()
+    port = free_port()
     root = f"bench{uuid.uuid4().hex[:6]}"
     endpoint = f"tcp/127.0.0.1:{port}"
     router = subprocess.Popen(_cli("router", "--listen", endpoint, "--no-multicast-scouting", "--root", root),
