@@ -49,14 +49,17 @@ class Preset:
     bc_demos: int  # scripted robot demonstrations per training hammer, for behaviour cloning
     bc_epochs: int
     trial_size: tuple[int, int]  # camera resolution of the trials' simulator
+    max_sim_time: float  # simulated seconds a trial may take (success must come within 60)
     hyperparameters: dict[str, Any] = field(default_factory=dict)
 
 
 PRESETS = {
     "quick": Preset(demos_per_hammer=4, demo_frames=(60, 90), eval_videos=2, eval_frames=(60, 80),
-                    trials=3, bc_demos=3, bc_epochs=4, trial_size=(320, 240), hyperparameters={}),
+                    trials=2, bc_demos=3, bc_epochs=4, trial_size=(320, 240), max_sim_time=30.0,
+                    hyperparameters={"steps": 300, "frame_stride": 4}),
     "full": Preset(demos_per_hammer=10, demo_frames=(60, 180), eval_videos=5, eval_frames=(60, 180),
-                   trials=10, bc_demos=10, bc_epochs=10, trial_size=(640, 480), hyperparameters={}),
+                   trials=10, bc_demos=10, bc_epochs=10, trial_size=(640, 480), max_sim_time=60.0,
+                   hyperparameters={}),
 }
 
 
@@ -175,7 +178,7 @@ services:
     depends_on: [router]
     restart: on-failure
   sim:
-    command: covgs sim --camera-rate 5 {flags}
+    command: covgs sim --camera-rate 2 --width 320 --height 240 {flags}
     depends_on: [router]
     restart: on-failure
   perception:
@@ -296,7 +299,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
             _write_json(out / "job_metrics.json", _get_json(f"{job_url}/metrics"))
         sel_json = out / "selection.json"
         st.run("eval-selection", covgs("eval", "selection", "--model", str(model), "--videos",
-                                       *map(str, robot), "--json", str(sel_json)))
+                                       *map(str, robot), "--json", str(sel_json),
+                                       "--threads", "1"))
         trial_jsons = []
         methods = [("learned", ["--errors", "perception", "--model", str(model)]),
                    ("oracle", ["--errors", "oracle"])]
@@ -308,6 +312,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
             argv = covgs("eval", "trials", *extra, "--hammers", ",".join(HAMMERS_ALL),
                          "--trials", str(trials), "--seed", str(ns.seed + 500), "--json", str(j),
                          f"--sim-arg=--width={w}", f"--sim-arg=--height={h}",
+                         "--max-sim-time", str(preset.max_sim_time),
                          "--log-dir", str(st.logs / f"trials-{name}"))
             rc = st.run(f"trials-{name}", argv, check=name in ("learned", "oracle"))
             if rc == 0:
