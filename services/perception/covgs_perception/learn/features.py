@@ -51,17 +51,25 @@ class FeatureExtractor:
     """
 
     def __init__(self, max_keypoints: int = 200, patch_size: int = 16, fast_threshold: int = 12,
-                 oversample: float = 1.5) -> None:
+                 oversample: float = 1.5, grid: tuple[int, int] | None = None) -> None:
         if max_keypoints < 2:
             raise ValueError("max_keypoints must be at least 2")
         if patch_size < 4 or patch_size % 2:
             raise ValueError("patch_size must be even and at least 4")
         self.max_keypoints = max_keypoints
         self.patch_size = patch_size
-        self._orb = cv2.ORB.create(
-            nfeatures=int(max_keypoints * oversample), scaleFactor=1.3, nlevels=4,
-            edgeThreshold=15, patchSize=15, fastThreshold=fast_threshold,
-        )
+        self.grid = grid
+        if grid is not None:
+            # a quota per image tile: a strongly textured background (sand, clutter) otherwise
+            # takes every keypoint of the budget and small objects such as a nail head get none
+            self._orb = cv2.ORB.create(
+                nfeatures=int(max_keypoints * 8), scaleFactor=1.3, nlevels=3, edgeThreshold=8,
+                patchSize=15, fastThreshold=min(fast_threshold, 5))
+        else:
+            self._orb = cv2.ORB.create(
+                nfeatures=int(max_keypoints * oversample), scaleFactor=1.3, nlevels=4,
+                edgeThreshold=15, patchSize=15, fastThreshold=fast_threshold,
+            )
 
     def __call__(self, image_rgb: np.ndarray) -> Features:
         """One HxWx3 uint8 RGB image -> its :class:`Features` (at most ``max_keypoints``)."""
@@ -75,9 +83,34 @@ class FeatureExtractor:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8),
                             np.zeros((0, self.patch_size, self.patch_size, 3), np.uint8), (w, h))
         resp = np.array([k.response for k in kps], np.float32)
-        order = np.argsort(-resp, kind="stable")[: self.max_keypoints]
+        if self.grid is None:
+            order = np.argsort(-resp, kind="stable")[: self.max_keypoints]
+        else:
+            pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+            order = grid_order(pts, resp, (w, h), self.grid, self.max_keypoints)
         xy = np.array([kps[i].pt for i in order], np.float32).reshape(-1, 2)
         return Features(xy, desc[order], extract_patches(img, xy, self.patch_size), (w, h))
+
+
+def grid_order(xy: np.ndarray, resp: np.ndarray, size: tuple[int, int], grid: tuple[int, int],
+               k: int) -> np.ndarray:
+    """Up to ``k`` keypoint indices: the strongest ``k / tiles`` of every tile of a
+    ``grid = (columns, rows)`` partition, then the strongest of the rest. (N, 2), (N,) -> (<=k,)."""
+    w, h = size
+    gx, gy = grid
+    tile = (np.minimum(xy[:, 1] * gy // h, gy - 1) * gx
+            + np.minimum(xy[:, 0] * gx // w, gx - 1)).astype(np.int64)
+    per = max(1, k // (gx * gy))
+    by_resp = np.argsort(-resp, kind="stable")
+    rank_in_tile = np.zeros(len(resp), np.int64)
+    seen: dict[int, int] = {}
+    for i in by_resp:
+        t = int(tile[i])
+        rank_in_tile[i] = seen.get(t, 0)
+        seen[t] = rank_in_tile[i] + 1
+    first = by_resp[rank_in_tile[by_resp] < per]
+    rest = by_resp[rank_in_tile[by_resp] >= per]
+    return np.concatenate([first, rest])[:k]
 
 
 def extract_patches(image: np.ndarray, xy: np.ndarray, size: int) -> np.ndarray:

@@ -46,6 +46,7 @@ class ModelConfig:
     run_nodes: int = 24
     run_lines: int = 32
     min_line_length: float = 12.0
+    grid: tuple[int, int] | None = None  # ORB quota per tile (columns, rows); None: global
 
 
 @dataclass
@@ -98,7 +99,8 @@ class TaskModel:
         self.functions = functions.eval()
         self._fns: list[TaskFunction] = [cast(TaskFunction, f) for f in functions]
         self.info: dict[str, Any] = dict(info or {})
-        self.extractor = FeatureExtractor(cfg.run_keypoints, cfg.patch_size)
+        self.extractor = FeatureExtractor(cfg.run_keypoints, cfg.patch_size,
+                                          grid=tuple(cfg.grid) if cfg.grid else None)
         self.sizes = PruneSizes(nodes=cfg.run_nodes, lines=cfg.run_lines,
                                 min_line_length=cfg.min_line_length)
 

@@ -59,6 +59,7 @@ class Signals:
     goal: torch.Tensor
     rest: torch.Tensor
     improve_end: torch.Tensor  # rho(e(t)) - rho(e(T)): the rest of the demo is an improvement
+    still: torch.Tensor  # exp(-tool motion t -> T / s_m): the tool of a demonstration moves
 
 
 def error_scale(spec: ConstraintSpec, size: tuple[int, int]) -> float:
@@ -100,8 +101,18 @@ def instance_signals(spec: ConstraintSpec, target_nodes: tuple[int, ...], inst: 
     move = np.linalg.norm(xy_final[inst[:, tg]] - xy[inst[:, tg]], axis=-1).mean(-1)
     rest = _neutral(np.log1p(move / sm), ok_final[inst[:, tg]].all(-1))
     improve_end = _neutral(r0 - rho(xy_final), okf)
+    # the hammer is what the demonstrator moves: two coincident static corners have no error
+    # and no motion, the face / nail-top pair a decreasing error and a moving tool node
+    tl = list(groups_tool(inst.shape[1], tg))
+    tmove = np.linalg.norm(xy_final[inst[:, tl]] - xy[inst[:, tl]], axis=-1).min(-1)
+    still = _neutral(np.exp(-tmove / sm), ok_final[inst[:, tl]].all(-1))
     return Signals(*(torch.as_tensor(a, dtype=torch.float32)
-                     for a in (improve, goal, rest, improve_end)))
+                     for a in (improve, goal, rest, improve_end, still)))
+
+
+def groups_tool(k: int, target_nodes: list[int]) -> tuple[int, ...]:
+    """The tool's node indices of an instance of k nodes: the ones not in the target."""
+    return tuple(i for i in range(k) if i not in target_nodes)
 
 
 def informative(sig: Signals, tau: float) -> bool:
@@ -118,6 +129,7 @@ class OrderWeights:
     goal: float = 1.0
     rest: float = 0.5
     temp: float = 0.1  # temperature T of the target distribution
+    move: float = 1.0  # weight of the tool-must-move term
 
 
 def instance_cost(sig: Signals, w: OrderWeights) -> torch.Tensor:
@@ -129,7 +141,7 @@ def instance_cost(sig: Signals, w: OrderWeights) -> torch.Tensor:
         return -(w.alpha * F.logsigmoid(r / w.tau) + (1 - w.alpha) * F.logsigmoid(-r / w.tau))
 
     return (orderness(sig.improve) + orderness(sig.improve_end) + w.goal * sig.goal
-            + w.rest * sig.rest)
+            + w.rest * sig.rest + w.move * sig.still)
 
 
 def order_loss(b: torch.Tensor, sig: Signals, w: OrderWeights) -> dict[str, torch.Tensor]:

@@ -36,7 +36,7 @@ from covgs_shared.task import ConstraintSpec, TaskSpec, load_task
 from covgs_perception.learn import data, objectives
 from covgs_perception.learn.features import desc_bits
 from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions, new_info
-from covgs_perception.learn.nn import PruneSizes, TaskFunction
+from covgs_perception.learn.nn import Candidates, PruneSizes, TaskFunction
 
 
 class TrainingStopped(Exception):
@@ -60,6 +60,9 @@ class TrainResult:
     curves_path: Path | None = None
 
 
+GRID_QUOTA = 8  # keypoints per ORB tile at least (TrainConfig.grid_for)
+
+
 @dataclass
 class TrainConfig:
     """Everything a training run depends on (stored in the model file)."""
@@ -77,7 +80,7 @@ class TrainConfig:
     weight_decay: float = 1e-5
     batch_frames: int = 8  # order steps: frames per step (pairs of neighbours)
     sim_batch_frames: int = 8  # similarity steps: frames per step, across objects
-    max_keypoints: int = 96  # per training frame
+    max_keypoints: int = 400  # per training frame
     patch_size: int = 16
     frame_stride: int = 2
     track_delta: int = 2
@@ -90,7 +93,7 @@ class TrainConfig:
     explore_nodes: int = 12
     train_lines: int = 12
     explore_lines: int = 12
-    run_keypoints: int = 200
+    run_keypoints: int = 400
     run_nodes: int = 24
     run_lines: int = 32
     min_line_length: float = 12.0
@@ -101,7 +104,12 @@ class TrainConfig:
     lambda_cons: float = 0.1
     lambda_part: float = 1.0
     lambda_var: float = 1.0
+    lambda_move: float = 1.0  # the tool's features move in a demonstration
+    mine: int = 24  # order steps: candidates added per frame from the demonstration's signals
+    train_until: float = 0.8  # order steps use frames in this first share of each video
     grad_clip: float = 5.0
+    orb_grid: list[int] | None = field(default_factory=lambda: [8, 6])  # [columns, rows]:
+    # an ORB keypoint quota per image tile (None: the strongest corners of the whole image)
     checkpoint_every: int = 100
     threads: int = 1  # torch threads: 2 threads on 2 shared busy cores run 10x slower
     cache_dir: str | None = None
@@ -120,7 +128,7 @@ class TrainConfig:
                      "checkpoint_every", "threads"):
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
                  "must be an integer >= 1")
-        for name in ("n2", "explore_nodes", "explore_lines", "seed"):
+        for name in ("n2", "explore_nodes", "explore_lines", "seed", "mine"):
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 0, name,
                  "must be an integer >= 0")
         need(0.0 < self.beta < 1.0, "beta", "must be in (0, 1)")
@@ -135,6 +143,10 @@ class TrainConfig:
         need(self.batch_frames % 2 == 0, "batch_frames", "must be even (pairs of neighbours)")
         need(self.run_keypoints >= self.run_nodes, "run_keypoints", "must be >= run_nodes")
         need(isinstance(self.task, str) and bool(self.task), "task", "must name a task")
+        need(self.orb_grid is None or (len(self.orb_grid) == 2 and min(self.orb_grid) >= 1),
+             "orb_grid", "must be None or [columns, rows] of positive integers")
+        need(0.0 < self.train_until <= 1.0, "train_until", "must be in (0, 1]")
+        need(self.lambda_move >= 0, "lambda_move", "must be >= 0")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
@@ -152,11 +164,22 @@ class TrainConfig:
             hidden=self.hidden, z_dim=self.z_dim, mp_steps=self.mp_steps,
             patch_size=self.patch_size, use_desc=self.use_desc, use_coords=self.use_coords,
             run_keypoints=self.run_keypoints, run_nodes=self.run_nodes, run_lines=self.run_lines,
-            min_line_length=self.min_line_length)
+            min_line_length=self.min_line_length,
+            grid=self.grid_for(self.run_keypoints))
 
     def prep_config(self) -> data.PrepConfig:
         return data.PrepConfig(self.max_keypoints, self.patch_size, self.frame_stride,
-                               self.track_delta)
+                               self.track_delta, self.grid_for(self.max_keypoints))
+
+    def grid_for(self, n: int) -> tuple[int, int] | None:
+        """``orb_grid`` coarsened so that every tile keeps at least ``GRID_QUOTA`` of ``n``
+        keypoints (a tile's quota of one or two would take a small object's second corner
+        from it): [8, 6] stays 8 x 6 at 400 keypoints and becomes 3 x 2 at 48."""
+        if not self.orb_grid:
+            return None
+        gx, gy = int(self.orb_grid[0]), int(self.orb_grid[1])
+        f = min(1.0, float(np.sqrt(n / (GRID_QUOTA * gx * gy))))
+        return max(1, round(gx * f)), max(1, round(gy * f))
 
 
 # --------------------------------------------------------------------------- batches
@@ -174,10 +197,13 @@ class _Pool:
     videos: list[data.PreparedVideo]
     refs: list[_FrameRef] = field(default_factory=list)
     by_object: dict[str, list[int]] = field(default_factory=dict)
+    until: float = 1.0  # frames in this first share of each video (the end is still: no order)
 
     def __post_init__(self) -> None:
         for vi, v in enumerate(self.videos):
             for t in range(v.n_frames - 1):  # a frame with a next kept frame for consistency
+                if t and v.frame[t] > self.until * v.length:
+                    break
                 if v.count[t] >= 4 and v.count[t + 1] >= 4:
                     self.by_object.setdefault(v.hammer, []).append(len(self.refs))
                     self.refs.append(_FrameRef(vi, t))
@@ -200,11 +226,84 @@ def _frame_inputs(v: data.PreparedVideo, t: int) -> dict[str, Any]:
     }
 
 
+def _part_scores(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
+                 inst: np.ndarray) -> torch.Tensor:
+    """The part scores of given instances (as :meth:`TaskFunction.exhaustive`). -> (K,)."""
+    part = ns.new_zeros(len(inst))
+    for r, g in enumerate(fn.struct.groups):
+        if len(g) == 1:
+            part = part + ns[torch.as_tensor(inst[:, g[0]]), r]
+        else:
+            assert fn.line_head is not None
+            lines = np.sort(inst[:, list(g)], axis=1)
+            part = part + fn.line_head(h0, coords, ns, torch.as_tensor(lines))[:, r]
+    return part
+
+
+def mine_instances(spec: ConstraintSpec, struct: Any, fr: dict[str, Any], k: int,
+                   rng: np.random.Generator, w: objectives.OrderWeights, goal_margin: float,
+                   min_line_length: float, n_tool: int = 96, n_sample: int = 4000
+                   ) -> np.ndarray:
+    """The ``k`` instances of a frame with the lowest training cost among a sample drawn from
+    the demonstration's tracks alone (no ground truth): tool nodes among the features that
+    move most until the end, target nodes among the tracked ones. So that the cross-entropy
+    target of :func:`objectives.order_loss` sees the right instance even while the part
+    scorers still prune it away. -> (<=k, n_nodes) feature indices."""
+    xy, xyf, okf = fr["xy"], fr["xy_final"], fr["ok_final"]
+    n = len(xy)
+    nk = struct.n_nodes
+    if k <= 0 or n < nk:
+        return np.zeros((0, nk), np.int64)
+    move = np.where(okf, np.linalg.norm(xyf - xy, axis=1), -1.0)
+    sm = 0.02 * float(np.hypot(*fr["size"]))
+    movers = np.argsort(-move, kind="stable")[:n_tool]
+    movers = movers[move[movers] >= 0.5 * sm]
+    tracked = np.where(okf)[0]
+    if len(tracked) < 2 or len(movers) < 1:
+        return np.zeros((0, nk), np.int64)
+    tool_g, target_g = struct.groups
+    if nk == 2:  # point to point: every mover with every tracked feature
+        ga, gb = np.meshgrid(movers, tracked, indexing="ij")
+        inst = np.stack([ga.reshape(-1), gb.reshape(-1)], 1).astype(np.int64)
+    else:
+        inst = np.stack([rng.choice(movers if i in tool_g else tracked, n_sample)
+                         for i in range(nk)], 1).astype(np.int64)
+    distinct = np.ones(len(inst), bool)
+    for a in range(nk):
+        for b in range(a + 1, nk):
+            distinct &= inst[:, a] != inst[:, b]
+    for g in struct.groups:
+        if len(g) == 2:
+            distinct &= np.linalg.norm(xy[inst[:, g[0]]] - xy[inst[:, g[1]]], axis=1) \
+                >= min_line_length
+    inst = inst[distinct]
+    for g in struct.groups:  # a line's endpoints in index order, as the pruning builds them
+        if len(g) == 2:
+            inst[:, list(g)] = np.sort(inst[:, list(g)], axis=1)
+    inst = np.unique(inst, axis=0)
+    if not len(inst):
+        return inst
+    sig = objectives.instance_signals(spec, target_g, inst, xy, fr["xy_next"], fr["ok_next"],
+                                      xyf, okf, fr["size"], goal_margin)
+    cost = objectives.instance_cost(sig, w).numpy()
+    return inst[np.argsort(cost, kind="stable")[:k]]
+
+
 def _run_frame(fn: TaskFunction, spec: ConstraintSpec, fr: dict[str, Any], sizes: PruneSizes,
                rng: np.random.Generator, w: objectives.OrderWeights, with_signals: bool = True,
-               goal_margin: float = 1.0) -> dict[str, Any] | None:
+               goal_margin: float = 1.0, mine: int = 0) -> dict[str, Any] | None:
     h0, ns = fn.node_inputs(fr["patches"], fr["bits"], fr["coords"])
     cand = fn.candidates(h0, fr["coords"], ns, fr["xy"], sizes, rng)
+    if with_signals and mine > 0:
+        extra = mine_instances(spec, fn.struct, fr, mine, rng, w, goal_margin,
+                               sizes.min_line_length)
+        if len(extra):
+            allinst = np.concatenate([cand.inst, extra])
+            _, first = np.unique(allinst, axis=0, return_index=True)
+            new = np.sort(first[first >= len(cand.inst)]) - len(cand.inst)
+            if len(new):
+                cand = Candidates(np.concatenate([cand.inst, extra[new]]), torch.cat(
+                    [cand.part, _part_scores(fn, h0, fr["coords"], ns, extra[new])]))
     if len(cand.inst) < 2:
         return None
     b, z = fn.score(h0, fr["coords"], cand)
@@ -257,7 +356,7 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     for i, od in enumerate(opened):
         videos += data.prepare_dataset(od, i, config.prep_config(), config.cache_dir,
                                        log=(cb.on_log if cb else None))
-    pool = _Pool(videos)
+    pool = _Pool(videos, until=config.train_until)
     n_obj = len(pool.by_object)
     _log(cb, f"{len(pool.refs)} training frames from {len(videos)} videos, "
              f"objects {sorted(pool.by_object)}; data ready in {time.monotonic() - t_start:.1f}s")
@@ -272,7 +371,7 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     sizes = PruneSizes(config.train_nodes, config.train_lines, config.min_line_length,
                        config.explore_nodes, config.explore_lines)
     ow = objectives.OrderWeights(config.alpha, config.tau, config.lambda_goal, config.lambda_rest,
-                                 config.target_temp)
+                                 config.target_temp, config.lambda_move)
     history: dict[str, list[tuple[int, float]]] = {}
     step0 = 0
     ckpt = Path(checkpoint) if checkpoint is not None else None
@@ -354,7 +453,7 @@ def _order_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: T
         v = pool.videos[ref.video]
         pair = [_frame_inputs(v, ref.t), _frame_inputs(v, ref.t + 1)]
         for c, fn in zip(task.constraints, fns, strict=True):
-            outs = [_run_frame(fn, c, fr, sizes, rng, ow, True, config.goal_margin)
+            outs = [_run_frame(fn, c, fr, sizes, rng, ow, True, config.goal_margin, config.mine)
                     for fr in pair]
             for o in outs:
                 if o is None:

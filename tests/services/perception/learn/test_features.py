@@ -27,3 +27,11 @@ def test_patches_are_centred_and_replicate_the_border() -> None:
         FeatureExtractor(patch_size=5)
     with pytest.raises(ValueError, match="uint8 RGB"):
         FeatureExtractor()(np.zeros((10, 10), np.uint8))
+
+
+def test_grid_quota_spreads_keypoints_over_tiles() -> None:
+    img = next(iter(SynthDataset("A", 1).frames(0))).images["cam0"]
+    f = FeatureExtractor(max_keypoints=48, grid=(4, 3))(img)
+    assert 0 < len(f) <= 48
+    tiles = {(int(u * 4 // 320), int(v * 3 // 240)) for u, v in f.xy}
+    assert len(tiles) >= 8

@@ -1,0 +1,26 @@
+"""Preparation: the linear track pool agrees with tracking every keypoint on its own."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from covgs_perception.learn import data
+from covgs_perception.learn.features import FeatureExtractor
+from synth import SynthDataset
+
+
+def test_track_pool_matches_exact_tracking(monkeypatch: pytest.MonkeyPatch) -> None:
+    ds = SynthDataset("A", 1, length=24, seed=3)
+    images = [f.images["cam0"] for f in ds.frames(0)]
+    cfg = data.PrepConfig(48, 16, 2, 2, (3, 2))
+    ex = FeatureExtractor(48, 16, grid=(3, 2))
+    monkeypatch.setattr(data, "EXACT_TRACKING_WORK", 10**9)
+    exact = data.prepare_video(images, cfg, ex)
+    monkeypatch.setattr(data, "EXACT_TRACKING_WORK", 0)
+    pool = data.prepare_video(images, cfg, ex)
+    valid = np.arange(48)[None, :] < exact["count"][:, None]
+    for k in ("next", "final"):
+        both = exact[f"ok_{k}"] & pool[f"ok_{k}"] & valid
+        assert both.sum() >= 0.8 * exact[f"ok_{k}"][valid].sum()
+        d = np.linalg.norm(exact[f"xy_{k}"] - pool[f"xy_{k}"], axis=-1)[both]
+        assert np.percentile(d, 95) < 1.0, k
