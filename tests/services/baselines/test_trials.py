@@ -14,10 +14,9 @@ from tests.conftest import covgs_cmd
 
 @pytest.mark.slow
 def test_one_bc_trial_through_the_real_runner_and_sim(tmp_path):
-    pytest.importorskip("covgs_sim.service")
-    trials = pytest.importorskip("covgs_controller.trials")
-    if "bc" not in getattr(trials, "METHODS", {}):
-        pytest.skip("this trial runner has no --method bc")
+    from covgs_controller import trials
+
+    assert "bc" in trials.METHODS  # the runner's --method bc is what this test drives
     import torch
     from covgs_baselines.bc import BCConfig, make_net, save_model
     from covgs_baselines.record import record_trajectory
