@@ -43,6 +43,9 @@ def test_one_bc_trial_through_the_real_runner_and_sim(tmp_path):
     assert res["hammer"] == "B" and res["trials"] == 1
     (d,) = res["details"]
     assert d["phase"] == "CONVERGED" and 5 <= d["steps"] <= 60, d
-    assert d.get("kicks", 0) == 0, d  # every frame answered by the bc process itself
+    # every frame but possibly the first is answered by the bc process itself: the first frame
+    # after the reset can be in flight before the process has it (seen once in CI-like runs; the
+    # runner's kick then steps the sim); more would mean the process stopped answering frames
+    assert d.get("kicks", 0) <= 1, d
     log = (tmp_path / "logs" / "controller.log").read_text()
     assert "baseline bc --instance" in log and "Traceback" not in log
