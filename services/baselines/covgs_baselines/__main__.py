@@ -22,7 +22,7 @@ import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from covgs_shared.bus import SessionArgs, add_session_args
@@ -73,6 +73,37 @@ def _to_js_order(v: np.ndarray, names: list[str], js_names: list[str]) -> np.nda
     return out
 
 
+def _tracking_law(desc: Any, names: list[str], kp: float) -> Any:
+    """The joint tracking law with the robot's speed and joint limits, in the policy's joint order."""
+    from covgs_baselines.tracking import TrackingLaw
+
+    dn = list(desc.joint_names) if desc else []
+    known = desc is not None and bool(names)
+    return TrackingLaw(kp=kp,
+                       max_velocity=_in_order(desc.max_velocity, dn, names) if known else None,
+                       lower=_in_order(desc.lower, dn, names) if known else None,
+                       upper=_in_order(desc.upper, dn, names) if known else None)
+
+
+def _in_policy_order(names: list[str], box: dict[str, Any],
+                     step: Callable[[Any, Any, np.ndarray], Any]) -> Callable[[Any, bool], Any]:
+    """Wrap ``step(policy, frame, q)`` so it sees joints in its own order (``names``) and its
+    velocities go back in the order of the robot's joint states; a restart resets the policy."""
+    from covgs_baselines.tracking import reorder
+
+    def policy(f: Any, restart: bool) -> Any:
+        pol = box["policy"]
+        if restart:
+            pol.reset()
+        js_names = list(f.joints.names)
+        q = reorder(f.joints.positions, js_names, names) if names else f.joints.positions
+        d = step(pol, f, q)
+        d.qdot = _to_js_order(d.qdot, names, js_names)
+        return d
+
+    return policy
+
+
 def _serve(factory: Callable[[], BaselineService]) -> int:
     svc = factory()
     stop = threading.Event()
@@ -104,8 +135,8 @@ def replay_main(argv: list[str], prog: str) -> int:
     ns = p.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if ns.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
-    from covgs_baselines.service import BaselineService, Frame
-    from covgs_baselines.tracking import Decision, ReplayPolicy, TrackingLaw, Trajectory, reorder
+    from covgs_baselines.service import BaselineService
+    from covgs_baselines.tracking import ReplayPolicy, Trajectory
 
     path = str(ns.trajectory)
     if "{hammer}" in path:
@@ -122,24 +153,10 @@ def replay_main(argv: list[str], prog: str) -> int:
     box: dict[str, ReplayPolicy] = {}
 
     def factory() -> BaselineService:
-        def policy(f: Frame, restart: bool) -> Decision:
-            rp = box["policy"]
-            if restart:
-                rp.reset()
-            js_names = list(f.joints.names)
-            q = reorder(f.joints.positions, js_names, names) if names else f.joints.positions
-            d = rp.step(f.stamp, q)
-            d.qdot = _to_js_order(d.qdot, names, js_names)
-            return d
-
+        policy = _in_policy_order(names, box, lambda rp, f, q: rp.step(f.stamp, q))
         svc = BaselineService(SessionArgs.from_namespace(ns), "replay", policy, need_pixels=False,
                               instance=ns.instance, ttl=ns.ttl, describe_timeout=ns.describe_timeout)
-        desc = svc.desc
-        dn = list(desc.joint_names) if desc else []
-        law = TrackingLaw(kp=ns.kp,
-                          max_velocity=_in_order(desc.max_velocity, dn, names) if desc and names else None,
-                          lower=_in_order(desc.lower, dn, names) if desc and names else None,
-                          upper=_in_order(desc.upper, dn, names) if desc and names else None)
+        law = _tracking_law(svc.desc, names, ns.kp)
         box["policy"] = ReplayPolicy(traj, law, period=ns.period, tolerance=ns.tolerance,
                                      settle_frames=ns.settle_frames, settle_timeout=ns.settle_timeout)
         return svc
@@ -165,8 +182,8 @@ def bc_main(argv: list[str], prog: str) -> int:
     logging.basicConfig(level=logging.DEBUG if ns.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     from covgs_baselines.bc import BCPredictor
-    from covgs_baselines.service import BaselineService, Frame
-    from covgs_baselines.tracking import Decision, TargetPolicy, TrackingLaw, reorder
+    from covgs_baselines.service import BaselineService
+    from covgs_baselines.tracking import TargetPolicy
 
     try:
         model = BCPredictor.load(ns.model, threads=ns.threads)
@@ -177,25 +194,11 @@ def bc_main(argv: list[str], prog: str) -> int:
     box: dict[str, TargetPolicy] = {}
 
     def factory() -> BaselineService:
-        def policy(f: Frame, restart: bool) -> Decision:
-            tp = box["policy"]
-            if restart:
-                tp.reset()
-            js_names = list(f.joints.names)
-            q = reorder(f.joints.positions, js_names, names) if names else f.joints.positions
-            d = tp.step(q, model.predict(f.images))
-            d.qdot = _to_js_order(d.qdot, names, js_names)
-            return d
-
+        policy = _in_policy_order(names, box, lambda tp, f, q: tp.step(q, model.predict(f.images)))
         svc = BaselineService(SessionArgs.from_namespace(ns), "bc", policy, need_pixels=True,
                               cameras=model.cameras, instance=ns.instance, ttl=ns.ttl,
                               describe_timeout=ns.describe_timeout)
-        desc = svc.desc
-        dn = list(desc.joint_names) if desc else []
-        law = TrackingLaw(kp=ns.kp,
-                          max_velocity=_in_order(desc.max_velocity, dn, names) if desc and names else None,
-                          lower=_in_order(desc.lower, dn, names) if desc and names else None,
-                          upper=_in_order(desc.upper, dn, names) if desc and names else None)
+        law = _tracking_law(svc.desc, names, ns.kp)
         box["policy"] = TargetPolicy(law, reach_tol=ns.reach_tol, steady_tol=ns.steady_tol,
                                      steady_frames=ns.steady_frames, max_frames=ns.max_frames,
                                      smoothing=ns.smoothing)
