@@ -286,7 +286,7 @@ class TaskFunction(nn.Module):
             keep = np.sort(keep)
             per_role.append((lines[keep], ls[keep]))
         (pa, sa), (pb, sb) = per_role
-        inst, pair = _combine(pa, pb)
+        inst, pair = combine_parts(pa, pb)
         part = sa[torch.as_tensor(pair[:, 0])] + sb[torch.as_tensor(pair[:, 1])]
         return Candidates(inst, part)
 
@@ -322,7 +322,7 @@ def _top(scores: np.ndarray, k: int) -> np.ndarray:
     return np.sort(np.argpartition(-scores, k - 1)[:k]).astype(np.int64)
 
 
-def _combine(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def combine_parts(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Tool parts x target parts sharing no feature -> (K, k) instances, (K, 2) part indices."""
     ga, gb = np.meshgrid(np.arange(len(pa)), np.arange(len(pb)), indexing="ij")
     ia, ib = ga.reshape(-1), gb.reshape(-1)

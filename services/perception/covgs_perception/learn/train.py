@@ -33,10 +33,10 @@ import numpy as np
 import torch
 from covgs_shared.task import ConstraintSpec, TaskSpec, load_task
 
-from covgs_perception.learn import data, objectives
+from covgs_perception.learn import data, graphs, mining, objectives
 from covgs_perception.learn.features import desc_bits
 from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions, new_info
-from covgs_perception.learn.nn import Candidates, PruneSizes, TaskFunction
+from covgs_perception.learn.nn import Candidates, PruneSizes, TaskFunction, combine_parts
 
 
 class TrainingStopped(Exception):
@@ -60,7 +60,8 @@ class TrainResult:
     curves_path: Path | None = None
 
 
-GRID_QUOTA = 8  # keypoints per ORB tile at least (TrainConfig.grid_for)
+GRID_QUOTA = 4  # keypoints per ORB tile at least (TrainConfig.grid_for)
+TARGETS = ("agreement", "per_frame")
 
 
 @dataclass
@@ -80,7 +81,7 @@ class TrainConfig:
     weight_decay: float = 1e-5
     batch_frames: int = 8  # order steps: frames per step (pairs of neighbours)
     sim_batch_frames: int = 8  # similarity steps: frames per step, across objects
-    max_keypoints: int = 400  # per training frame
+    max_keypoints: int = 800  # per training frame
     patch_size: int = 16
     frame_stride: int = 2
     track_delta: int = 2
@@ -93,7 +94,7 @@ class TrainConfig:
     explore_nodes: int = 12
     train_lines: int = 12
     explore_lines: int = 12
-    run_keypoints: int = 400
+    run_keypoints: int = 800
     run_nodes: int = 24
     run_lines: int = 32
     min_line_length: float = 12.0
@@ -108,7 +109,13 @@ class TrainConfig:
     mine: int = 24  # order steps: candidates added per frame from the demonstration's signals
     train_until: float = 0.8  # order steps use frames in this first share of each video
     grad_clip: float = 5.0
-    orb_grid: list[int] | None = field(default_factory=lambda: [8, 6])  # [columns, rows]:
+    targets: str = "agreement"  # what the order steps' cross-entropy is trained towards:
+    # "agreement" the answer the demonstrations agree on (learn.mining), "per_frame" the
+    # softmax of each frame's own instance costs (objectives.order_loss)
+    lambda_node: float = 1.0  # agreement: the node and line scorers' own cross-entropy
+    pos_per_role: int = 8  # agreement: positive parts per role added to a frame's candidates
+    train_keypoints: int = 320  # agreement: features of a frame per order step (0: all)
+    orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
     # an ORB keypoint quota per image tile (None: the strongest corners of the whole image)
     checkpoint_every: int = 100
     threads: int = 1  # torch threads: 2 threads on 2 shared busy cores run 10x slower
@@ -147,6 +154,12 @@ class TrainConfig:
              "orb_grid", "must be None or [columns, rows] of positive integers")
         need(0.0 < self.train_until <= 1.0, "train_until", "must be in (0, 1]")
         need(self.lambda_move >= 0, "lambda_move", "must be >= 0")
+        need(self.targets in TARGETS, "targets", f"must be one of {', '.join(TARGETS)}")
+        need(self.lambda_node >= 0, "lambda_node", "must be >= 0")
+        need(isinstance(self.pos_per_role, int) and self.pos_per_role >= 1, "pos_per_role",
+             "must be an integer >= 1")
+        need(isinstance(self.train_keypoints, int) and self.train_keypoints >= 0,
+             "train_keypoints", "must be an integer >= 0")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
@@ -174,7 +187,7 @@ class TrainConfig:
     def grid_for(self, n: int) -> tuple[int, int] | None:
         """``orb_grid`` coarsened so that every tile keeps at least ``GRID_QUOTA`` of ``n``
         keypoints (a tile's quota of one or two would take a small object's second corner
-        from it): [8, 6] stays 8 x 6 at 400 keypoints and becomes 3 x 2 at 48."""
+        from it): [16, 12] stays 16 x 12 at 800 keypoints, 12 x 9 at 400, 4 x 3 at 48."""
         if not self.orb_grid:
             return None
         gx, gy = int(self.orb_grid[0]), int(self.orb_grid[1])
@@ -198,6 +211,19 @@ class _Pool:
     refs: list[_FrameRef] = field(default_factory=list)
     by_object: dict[str, list[int]] = field(default_factory=dict)
     until: float = 1.0  # frames in this first share of each video (the end is still: no order)
+    goals: dict[str, mining.Goal] = field(default_factory=dict)  # agreement targets only
+    min_line_length: float = 12.0
+    _labels: dict[tuple[int, int], mining.FrameLabels] = field(default_factory=dict)
+
+    def labels(self, ref: _FrameRef) -> mining.FrameLabels | None:
+        v = self.videos[ref.video]
+        goal = self.goals.get(v.camera)
+        if goal is None:
+            return None
+        key = (ref.video, ref.t)
+        if key not in self._labels:
+            self._labels[key] = mining.frame_labels(v, ref.t, goal, self.min_line_length)
+        return self._labels[key]
 
     def __post_init__(self) -> None:
         for vi, v in enumerate(self.videos):
@@ -211,19 +237,46 @@ class _Pool:
             raise ValueError("no usable training frames (every frame has fewer than 4 features)")
 
 
-def _frame_inputs(v: data.PreparedVideo, t: int) -> dict[str, Any]:
+def _frame_inputs(v: data.PreparedVideo, t: int, keep: np.ndarray | None = None
+                  ) -> dict[str, Any]:
+    """The model's inputs of kept frame ``t`` (all its features, or those of ``keep``)."""
     c = int(v.count[t])
-    xy = v.xy[t, :c]
+    idx = np.arange(c) if keep is None else keep
+    xy = v.xy[t, idx]
     w, h = v.size
     coords = (xy / np.array([w, h], np.float32) * 2.0 - 1.0).astype(np.float32)
     return {
-        "patches": torch.from_numpy(np.ascontiguousarray(v.patches[t, :c])),
-        "bits": torch.from_numpy(desc_bits(v.desc[t, :c])),
+        "patches": torch.from_numpy(np.ascontiguousarray(v.patches[t, idx])),
+        "bits": torch.from_numpy(desc_bits(v.desc[t, idx])),
         "coords": torch.from_numpy(coords), "xy": xy.astype(np.float64),
-        "xy_next": v.xy_next[t, :c].astype(np.float64), "ok_next": v.ok_next[t, :c],
-        "xy_final": v.xy_final[t, :c].astype(np.float64), "ok_final": v.ok_final[t, :c],
+        "xy_next": v.xy_next[t, idx].astype(np.float64), "ok_next": v.ok_next[t, idx],
+        "xy_final": v.xy_final[t, idx].astype(np.float64), "ok_final": v.ok_final[t, idx],
         "size": v.size,
     }
+
+
+def _subsample(v: data.PreparedVideo, t: int, labels: mining.FrameLabels | None, n: int,
+               rng: np.random.Generator) -> tuple[np.ndarray | None, mining.FrameLabels | None]:
+    """A random ``n`` of the frame's features, every labelled one among them, and the labels
+    in the subset's indices; (None, labels) when the frame has at most ``n`` features. Each
+    step then costs a fraction of the full frame, and sees its negatives in turn."""
+    c = int(v.count[t])
+    if n <= 0 or c <= n:
+        return None, labels
+    must = np.zeros(c, bool)
+    if labels is not None:
+        for a in (labels.tool, labels.target, labels.tool_lines, labels.target_lines):
+            must[np.asarray(a, np.int64).reshape(-1)] = True
+    rest = np.where(~must)[0]
+    extra = rng.choice(rest, max(0, min(len(rest), n - int(must.sum()))), replace=False)
+    keep = np.sort(np.concatenate([np.where(must)[0], extra])).astype(np.int64)
+    if labels is None:
+        return keep, None
+    where = np.full(c, -1, np.int64)
+    where[keep] = np.arange(len(keep))
+    return keep, mining.FrameLabels(where[labels.tool], where[labels.target],
+                                    np.sort(where[labels.tool_lines], axis=1),
+                                    np.sort(where[labels.target_lines], axis=1))
 
 
 def _part_scores(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
@@ -289,11 +342,107 @@ def mine_instances(spec: ConstraintSpec, struct: Any, fr: dict[str, Any], k: int
     return inst[np.argsort(cost, kind="stable")[:k]]
 
 
+def _multi_positive_ce(scores: torch.Tensor, positive: np.ndarray) -> torch.Tensor | None:
+    """``-log sum_{i in P} softmax(scores)_i``: the selection puts its mass on any of the
+    positives (the demonstration marks a few features of one physical point). None without
+    positives. (K,), (K,) bool -> ()."""
+    if not positive.any() or len(scores) < 2:
+        return None
+    pos = torch.as_tensor(positive)
+    return torch.logsumexp(scores, 0) - torch.logsumexp(scores[pos], 0)
+
+
+def _role_parts(struct: Any, labels: mining.FrameLabels) -> list[np.ndarray]:
+    """The positive parts of each role: (m, 1) nodes or (L, 2) lines."""
+    out = []
+    for r, g in enumerate(struct.groups):
+        if len(g) == 1:
+            out.append((labels.tool if r == 0 else labels.target)[:, None])
+        else:
+            out.append(labels.tool_lines if r == 0 else labels.target_lines)
+    return out
+
+
+def _is_positive(inst: np.ndarray, struct: Any, parts: list[np.ndarray]) -> np.ndarray:
+    """Which instances (K, k) have a positive part in every role that has positives."""
+    ok = np.ones(len(inst), bool)
+    for g, pos in zip(struct.groups, parts, strict=True):
+        if not len(pos):
+            continue
+        mine = inst[:, list(g)]
+        if len(g) == 2:
+            mine = np.sort(mine, axis=1)
+        ok &= (mine[:, None, :] == pos[None, :, :]).all(-1).any(-1)
+    return ok
+
+
+def _with_positives(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
+                    cand: Candidates, parts: list[np.ndarray], k: int,
+                    rng: np.random.Generator) -> Candidates:
+    """The candidates plus instances built from up to ``k`` positive parts per role (a role
+    without positives contributes its candidates' parts), so the cross-entropy always has the
+    demonstration's answer to put mass on, even while the pruning still misses it."""
+    role_parts = []
+    for g, pos in zip(fn.struct.groups, parts, strict=True):
+        if len(pos):
+            role_parts.append(pos[rng.permutation(len(pos))[:k]])
+        else:
+            own = cand.inst[:, list(g)]
+            if len(g) == 2:
+                own = np.sort(own, axis=1)
+            own = np.unique(own, axis=0)
+            role_parts.append(own[rng.permutation(len(own))[:k]])
+    if any(len(p) == 0 for p in role_parts):
+        return cand
+    if len(fn.struct.groups[0]) == 1:
+        extra, _ = combine_parts(role_parts[0], role_parts[1])
+    else:
+        extra, _ = graphs.line_pairs(role_parts[0], role_parts[1])
+    if not len(extra):
+        return cand
+    allinst = np.concatenate([cand.inst, extra])
+    _, first = np.unique(allinst, axis=0, return_index=True)
+    new = np.sort(first[first >= len(cand.inst)]) - len(cand.inst)
+    if not len(new):
+        return cand
+    return Candidates(np.concatenate([cand.inst, extra[new]]), torch.cat(
+        [cand.part, _part_scores(fn, h0, coords, ns, extra[new])]))
+
+
+def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
+                 xy: np.ndarray, cand: Candidates, parts: list[np.ndarray]
+                 ) -> list[torch.Tensor]:
+    """The node scorer over every feature of the frame, and the line scorer over the frame's
+    candidate and positive lines, each towards the demonstration's parts."""
+    losses = []
+    for r, (g, pos) in enumerate(zip(fn.struct.groups, parts, strict=True)):
+        if not len(pos):
+            continue
+        node_pos = np.zeros(len(xy), bool)
+        node_pos[np.unique(pos)] = True
+        ce = _multi_positive_ce(ns[:, r], node_pos)
+        if ce is not None:
+            losses.append(ce)
+        if len(g) == 2:
+            assert fn.line_head is not None
+            lines = np.unique(np.concatenate([np.sort(cand.inst[:, list(g)], axis=1), pos]),
+                              axis=0)
+            ls = fn.line_head(h0, coords, ns, torch.as_tensor(lines))[:, r]
+            ce = _multi_positive_ce(ls, (lines[:, None, :] == pos[None]).all(-1).any(-1))
+            if ce is not None:
+                losses.append(ce)
+    return losses
+
+
 def _run_frame(fn: TaskFunction, spec: ConstraintSpec, fr: dict[str, Any], sizes: PruneSizes,
                rng: np.random.Generator, w: objectives.OrderWeights, with_signals: bool = True,
-               goal_margin: float = 1.0, mine: int = 0) -> dict[str, Any] | None:
+               goal_margin: float = 1.0, mine: int = 0,
+               labels: mining.FrameLabels | None = None, pos_per_role: int = 8
+               ) -> dict[str, Any] | None:
     h0, ns = fn.node_inputs(fr["patches"], fr["bits"], fr["coords"])
     cand = fn.candidates(h0, fr["coords"], ns, fr["xy"], sizes, rng)
+    if labels is not None:
+        return _agreement_frame(fn, fr, h0, ns, cand, labels, rng, pos_per_role)
     if with_signals and mine > 0:
         extra = mine_instances(spec, fn.struct, fr, mine, rng, w, goal_margin,
                                sizes.min_line_length)
@@ -319,6 +468,31 @@ def _run_frame(fn: TaskFunction, spec: ConstraintSpec, fr: dict[str, Any], sizes
         top = int(torch.argmax(b))
         out["top_goal"] = float(sig.goal[top])
     return out
+
+
+def _agreement_frame(fn: TaskFunction, fr: dict[str, Any], h0: torch.Tensor, ns: torch.Tensor,
+                     cand: Candidates, labels: mining.FrameLabels, rng: np.random.Generator,
+                     k: int) -> dict[str, Any] | None:
+    """One frame's order terms with the demonstrations' agreed answer as the target."""
+    parts = _role_parts(fn.struct, labels)
+    if not any(len(p) for p in parts):
+        return None
+    cand = _with_positives(fn, h0, fr["coords"], ns, cand, parts, k, rng)
+    if len(cand.inst) < 2:
+        return None
+    b, z = fn.score(h0, fr["coords"], cand)
+    positive = _is_positive(cand.inst, fn.struct, parts)
+    full = _multi_positive_ce(b, positive)
+    part = _multi_positive_ce(cand.part, positive)
+    if full is None or part is None:
+        return None
+    node = _part_losses(fn, h0, fr["coords"], ns, fr["xy"], cand, parts)
+    top = int(torch.argmax(b))
+    return {"b": b, "z": z, "zbar": objectives.expected_embedding(b, z),
+            "full": {"total": full}, "part": {"total": part},
+            "node": torch.stack(node).mean() if node else None,
+            "top_positive": float(positive[top]),
+            "both_sides": all(len(p) for p in parts)}
 
 
 # --------------------------------------------------------------------------- the run
@@ -356,7 +530,15 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     for i, od in enumerate(opened):
         videos += data.prepare_dataset(od, i, config.prep_config(), config.cache_dir,
                                        log=(cb.on_log if cb else None))
-    pool = _Pool(videos, until=config.train_until)
+    goals: dict[str, mining.Goal] = {}
+    if config.targets == "agreement":
+        goals = mining.find_goals(videos)
+        for cam, g in goals.items():
+            _log(cb, f"demonstrations agree on camera {cam}: goal point "
+                     f"({g.point[0]:.1f}, {g.point[1]:.1f}) px, axis direction "
+                     f"({g.direction[0]:.3f}, {g.direction[1]:.3f})")
+    pool = _Pool(videos, until=config.train_until, goals=goals,
+                 min_line_length=config.min_line_length)
     n_obj = len(pool.by_object)
     _log(cb, f"{len(pool.refs)} training frames from {len(videos)} videos, "
              f"objects {sorted(pool.by_object)}; data ready in {time.monotonic() - t_start:.1f}s")
@@ -451,14 +633,28 @@ def _order_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: T
     for ri in refs:
         ref = pool.refs[int(ri)]
         v = pool.videos[ref.video]
-        pair = [_frame_inputs(v, ref.t), _frame_inputs(v, ref.t + 1)]
+        pair, labs = [], []
+        for t in (ref.t, ref.t + 1):
+            lab = pool.labels(_FrameRef(ref.video, t)) if config.targets == "agreement" else None
+            keep, lab = _subsample(v, t, lab, config.train_keypoints if lab is not None else 0,
+                                   rng)
+            pair.append(_frame_inputs(v, t, keep))
+            labs.append(lab)
         for c, fn in zip(task.constraints, fns, strict=True):
-            outs = [_run_frame(fn, c, fr, sizes, rng, ow, True, config.goal_margin, config.mine)
-                    for fr in pair]
+            outs = [_run_frame(fn, c, fr, sizes, rng, ow, True, config.goal_margin, config.mine,
+                               lab, config.pos_per_role)
+                    for fr, lab in zip(pair, labs, strict=True)]
             for o in outs:
                 if o is None:
                     continue
                 loss = loss + o["full"]["total"] + config.lambda_part * o["part"]["total"]
+                if "top_positive" in o:
+                    if o["node"] is not None:
+                        loss = loss + config.lambda_node * o["node"]
+                    acc.setdefault(f"{c.kind}/ce", []).append(float(o["full"]["total"].detach()))
+                    if o["both_sides"]:
+                        acc.setdefault(f"{c.kind}/top1_positive", []).append(o["top_positive"])
+                    continue
                 for k in ("order", "goal", "rest", "expected"):
                     acc.setdefault(f"{c.kind}/{k}", []).append(float(o["full"][k].detach()))
                 acc.setdefault(f"{c.kind}/part_goal", []).append(float(o["part"]["goal"].detach()))
@@ -493,7 +689,9 @@ def _sim_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: Tra
     for c, fn in zip(task.constraints, fns, strict=True):
         zbars, names, zs = [], [], []
         for ref, v in frames:
-            o = _run_frame(fn, c, _frame_inputs(v, ref.t), sizes, rng, ow, with_signals=False)
+            keep, _ = _subsample(v, ref.t, None, config.train_keypoints, rng)
+            o = _run_frame(fn, c, _frame_inputs(v, ref.t, keep), sizes, rng, ow,
+                           with_signals=False)
             if o is None:
                 continue
             zbars.append(o["zbar"])

@@ -69,11 +69,13 @@ def test_deterministic_stop_and_resume(tmp_path: Path, cache_dir: str) -> None:
 def test_tiny_training_lowers_the_objective_and_beats_random(tmp_path: Path,
                                                               cache_dir: str) -> None:
     data = [SynthDataset(h, 3, length=32, seed=i) for i, h in enumerate("AB")]
-    cfg = TrainConfig.from_dict({**SMALL, "steps": 90, "cache_dir": cache_dir, "seed": 0})
+    # enough keypoints that the small synthetic faces get one in most frames
+    cfg = TrainConfig.from_dict({**SMALL, "steps": 90, "cache_dir": cache_dir, "seed": 0,
+                                 "max_keypoints": 96, "run_keypoints": 120})
     hist: dict[str, list[float]] = {}
     res = train(cfg, data, tmp_path / "m.pt",
                 TrainCallbacks(on_metric=lambda k, v, s: hist.setdefault(k, []).append(v)))
-    curve = np.array(hist["loss/point_to_point/expected"])
+    curve = np.array(hist["loss/point_to_point/ce"])  # towards the demonstrations' answer
     assert curve[-15:].mean() < curve[:15].mean()
     model = load_model(res.model_path)
     ev = evaluate_selection(model, [SynthDataset(h, 1, length=32, seed=i)

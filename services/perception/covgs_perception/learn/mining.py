@@ -1,0 +1,271 @@
+"""What the demonstrations say about the task, read from pixels and frame order alone.
+
+VGS-IL's frame-order objective asks, per frame, which instance's error the demonstrated
+motion decreases towards zero. Frame by frame that is ambiguous: a demonstration brings every
+point of the hammer close to *some* static point of the background at the end (the sand right
+beside the head is as near to the head's side as the nail top is to its face). What is not
+ambiguous is the agreement *across* demonstrations: the demonstrator always ends at the same
+target, with different hammers and from different starts, so the static point that the
+frame-order objective ranks near the top in the demonstrations of every object is the target.
+This module computes that agreement once per camera (the demonstrations of one camera share
+its view of the scene), then the per-frame answer the objective's cross-entropy is trained
+towards (:func:`frame_labels`).
+
+Definitions (pixels; one camera; ``t`` a kept frame, ``T`` the video's last frame):
+
+* mover: a feature tracked to ``T`` that moves at least ``move_px`` on the way (the tool);
+* static: a feature that moves less than ``static_px`` from ``t`` to ``t + Delta`` (the
+  target's points are still while the demonstrator works, and the nail top is occluded by the
+  face at the end, so "still until ``T``" would lose it);
+* a PP pair (mover m, static s) scores ``log(1 + |y_m(T) - y_s(t)| / 3) - 0.3 log(1 + |y_m(t) -
+  y_s(t)| / 3)``: the demonstration ends with the two together, having started apart;
+* goal point ``g``: the location most often among the targets of the ``top_pairs`` best pairs
+  of a frame, counted per demonstration (once each) and taken as the minimum over objects (the
+  target must agree for every hammer);
+* goal direction ``u``: the unit direction from ``g`` in which the movers' final positions
+  gather (the tool's axis ends on the target's axis, whatever the yaw of the hammer; the
+  handle's direction changes with it), again the minimum over objects of per-demo votes.
+
+Convention: ``u`` points from the target towards the tool side (up the hammer's head); the
+target line lies along ``-u`` from ``g``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from covgs_perception.learn.data import PreparedVideo
+
+
+@dataclass
+class MiningConfig:
+    move_px: float = 15.0  # a mover travels at least this far until the end
+    static_px: float = 0.7  # a static feature moves less than this over t -> t + Delta
+    top_pairs: int = 5  # pairs of a frame whose targets vote for the goal point
+    vote_until: float = 0.6  # frames in this first share of a video vote
+    cell_px: int = 2  # vote grid cell
+    goal_px: float = 5.0  # target features within this of g
+    tool_px: float = 15.0  # the tool feature ends at most this far from g
+    tool_slack_px: float = 3.0  # tool features ending within the best one's distance + this
+    axis_px: float = 10.0  # a line's feature within this of the goal axis (head edges: radius)
+    target_axis_px: float = 4.0  # the target's line is thin (the nail)
+    parallel_deg: float = 5.0  # a tool line ends within this of the axis direction
+    axis_len_px: float = 120.0  # how far along the axis the tool side reaches
+    target_len_px: float = 40.0  # how far along -u the target side reaches
+    rigid_px: float = 60.0  # movers ending this near g carry the tool's motion
+    rigid_match_px: float = 6.0  # features this near g mapped back into frame t are the tool's
+    angle_bins: int = 90  # over 180 degrees
+
+    def __post_init__(self) -> None:
+        for name in ("move_px", "static_px", "goal_px", "tool_px", "axis_px", "axis_len_px",
+                     "target_len_px", "vote_until"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MiningConfig.{name} must be positive")
+        if self.top_pairs < 1 or self.cell_px < 1 or self.angle_bins < 8:
+            raise ValueError("MiningConfig.top_pairs, cell_px >= 1 and angle_bins >= 8")
+
+
+@dataclass
+class Goal:
+    """Where the demonstrations of one camera end. point (2,) pixels, direction (2,) unit."""
+
+    point: np.ndarray
+    direction: np.ndarray
+    votes: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class FrameLabels:
+    """The demonstration's answer for one frame: feature indices.
+
+    Shapes: tool, target (m,) int; tool_lines, target_lines (L, 2) int, sorted within a row.
+    """
+
+    tool: np.ndarray
+    target: np.ndarray
+    tool_lines: np.ndarray
+    target_lines: np.ndarray
+
+
+def _movers_static(v: PreparedVideo, t: int, cfg: MiningConfig) -> tuple[np.ndarray, np.ndarray]:
+    n = int(v.count[t])
+    xy = v.xy[t, :n]
+    mv = np.linalg.norm(v.xy_final[t, :n] - xy, axis=1)
+    movers = np.where(v.ok_final[t, :n] & (mv >= cfg.move_px))[0]
+    still = np.linalg.norm(v.xy_next[t, :n] - xy, axis=1)
+    static = np.where(v.ok_next[t, :n] & (still < cfg.static_px) & (mv < cfg.move_px))[0]
+    return movers, static
+
+
+def _vote_frames(v: PreparedVideo, cfg: MiningConfig) -> range:
+    return range(max(1, int(cfg.vote_until * v.n_frames)))
+
+
+def find_goals(videos: list[PreparedVideo], cfg: MiningConfig | None = None) -> dict[str, Goal]:
+    """The goal point and direction per camera (see the module doc)."""
+    cfg = cfg or MiningConfig()
+    goals: dict[str, Goal] = {}
+    for cam in sorted({v.camera for v in videos}):
+        vs = [v for v in videos if v.camera == cam]
+        w, h = vs[0].size
+        gw, gh = w // cfg.cell_px + 1, h // cfg.cell_px + 1
+        objects = sorted({v.hammer for v in vs})
+        per_obj = {o: np.zeros((gh, gw), np.float32) for o in objects}
+        for v in vs:
+            seen = np.zeros((gh, gw), np.uint8)
+            for t in _vote_frames(v, cfg):
+                movers, static = _movers_static(v, t, cfg)
+                if not len(movers) or not len(static):
+                    continue
+                xy, xf = v.xy[t], v.xy_final[t]
+                d0 = np.linalg.norm(xy[movers][:, None] - xy[static][None], axis=-1)
+                dT = np.linalg.norm(xf[movers][:, None] - xy[static][None], axis=-1)
+                cost = np.log1p(dT / 3.0) - 0.3 * np.log1p(d0 / 3.0)
+                best = np.argsort(cost.ravel(), kind="stable")[:cfg.top_pairs]
+                p = xy[static[best % len(static)]]
+                c = np.clip((p / cfg.cell_px).astype(int), 0, [gw - 1, gh - 1])
+                seen[c[:, 1], c[:, 0]] = 1
+            per_obj[v.hammer] += cv2.dilate(seen, np.ones((3, 3), np.uint8))
+        stack = np.stack([per_obj[o] for o in objects])
+        score = stack.min(0) + 0.01 * stack.sum(0)
+        iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
+        g0 = (np.array([ix, iy], np.float64) + 0.5) * cfg.cell_px
+        g = _refine_point(vs, g0, cfg)
+        goals[cam] = Goal(g, _direction(vs, g, cfg, objects),
+                          {o: float(per_obj[o][iy, ix]) for o in objects})
+    return goals
+
+
+def _refine_point(vs: list[PreparedVideo], g0: np.ndarray, cfg: MiningConfig) -> np.ndarray:
+    """The median of the static features near the voted cell (the cell is coarse)."""
+    pts = []
+    for v in vs:
+        for t in _vote_frames(v, cfg):
+            _, static = _movers_static(v, t, cfg)
+            p = v.xy[t][static]
+            pts.append(p[np.linalg.norm(p - g0, axis=1) <= cfg.goal_px])
+    allp = np.concatenate(pts) if pts else np.zeros((0, 2))
+    return np.median(allp, axis=0) if len(allp) else g0
+
+
+def _direction(vs: list[PreparedVideo], g: np.ndarray, cfg: MiningConfig,
+               objects: list[str]) -> np.ndarray:
+    """The direction of lines through pairs of movers' final positions that pass by ``g``:
+    both silhouette edges of the head end parallel to the target's axis, whatever the yaw
+    (an angle from ``g`` to single points would be biased by the head's radius)."""
+    bins = cfg.angle_bins
+    per_obj = {o: np.zeros(bins) for o in objects}
+    for v in vs:
+        seen = np.zeros(bins)
+        for t in _vote_frames(v, cfg):
+            movers, _ = _movers_static(v, t, cfg)
+            p = v.xy_final[t][movers]
+            p = p[np.linalg.norm(p - g, axis=1) < cfg.axis_len_px]
+            if len(p) < 2:
+                continue
+            a, b = np.triu_indices(len(p), 1)
+            d = p[b] - p[a]
+            ln = np.linalg.norm(d, axis=1)
+            keep = ln >= 12.0
+            d, pa = d[keep] / ln[keep, None], p[a][keep]
+            normal = np.stack([-d[:, 1], d[:, 0]], 1)
+            near = np.abs(((g - pa) * normal).sum(1)) <= cfg.tool_px
+            ang = np.mod(np.arctan2(d[near, 1], d[near, 0]), np.pi)
+            np.add.at(seen, (ang / np.pi * bins).astype(np.int64) % bins, 1.0)
+        seen = seen + 0.5 * (np.roll(seen, 1) + np.roll(seen, -1))
+        per_obj[v.hammer] += seen / max(float(seen.sum()), 1.0)  # each demo counts once
+    # every object's demonstrations must agree: the geometric mean over objects
+    stack = np.stack([per_obj[o] / max(1, sum(v.hammer == o for v in vs)) for o in objects])
+    score = np.exp(np.log(stack + 1e-6).mean(0))
+    angle = (int(np.argmax(score)) + 0.5) / bins * np.pi
+    u = np.array([np.cos(angle), np.sin(angle)])
+    # towards the tool: the side of g where the movers end
+    side = []
+    for v in vs:
+        for t in _vote_frames(v, cfg):
+            movers, _ = _movers_static(v, t, cfg)
+            s, off = _along(v.xy_final[t][movers], g, u)
+            side.append(s[(off <= cfg.tool_px) & (np.abs(s) < cfg.axis_len_px)])
+    sa = np.concatenate(side) if side else np.zeros(0)
+    return u if float(np.median(sa)) >= 0 else -u if len(sa) else u
+
+
+def _along(p: np.ndarray, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position along ``u`` from ``g`` and distance from the axis, of points p (m, 2)."""
+    d = p - g
+    s = d @ u
+    off = np.abs(d @ np.array([-u[1], u[0]]))
+    return s, off
+
+
+def _pairs(idx: np.ndarray, xy: np.ndarray, min_len: float) -> np.ndarray:
+    if len(idx) < 2:
+        return np.zeros((0, 2), np.int64)
+    a, b = np.triu_indices(len(idx), 1)
+    rows = np.stack([idx[a], idx[b]], 1)
+    rows = rows[np.linalg.norm(xy[rows[:, 0]] - xy[rows[:, 1]], axis=1) >= min_len]
+    return np.sort(rows, axis=1).astype(np.int64)
+
+
+def _tool_by_rigid_motion(v: PreparedVideo, t: int, movers: np.ndarray, g: np.ndarray,
+                          cfg: MiningConfig) -> np.ndarray:
+    """The tool's features at ``g``'s place in frame ``t`` when none of them is tracked to the
+    end itself (the face is the part that meets the target, and is often lost there): the
+    movers that end near ``g`` carry the tool's motion t -> T, a similarity transform fitted
+    to them (RANSAC) maps ``g`` back into frame ``t``, and the features there are the tool's."""
+    n = int(v.count[t])
+    xy, xf = v.xy[t, :n], v.xy_final[t, :n]
+    near = movers[np.linalg.norm(xf[movers] - g, axis=1) <= cfg.rigid_px]
+    if len(near) < 3:
+        return np.zeros(0, np.int64)
+    M, inl = cv2.estimateAffinePartial2D(xy[near].astype(np.float32), xf[near].astype(np.float32),
+                                         method=cv2.RANSAC, ransacReprojThreshold=3.0)
+    if M is None or int(inl.sum()) < 3:
+        return np.zeros(0, np.int64)
+    A, b = M[:, :2].astype(np.float64), M[:, 2].astype(np.float64)
+    try:
+        p = np.linalg.solve(A, g - b)
+    except np.linalg.LinAlgError:
+        return np.zeros(0, np.int64)
+    moved = np.linalg.norm(xf - xy, axis=1) >= cfg.move_px  # tracked or not: on the tool
+    d = np.linalg.norm(xy - p, axis=1)
+    return np.where((d <= cfg.rigid_match_px) & (moved | ~v.ok_final[t, :n]))[0].astype(np.int64)
+
+
+def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
+                 cfg: MiningConfig | None = None) -> FrameLabels:
+    """The features of frame ``t`` that the demonstration says are the task's (module doc):
+    PP target = static features at ``g``; PP tool = the movers that end nearest ``g``; LL tool
+    = pairs of movers that end on the goal axis on the tool side; LL target = pairs of static
+    features on the axis on the target side (the first one at ``g``)."""
+    cfg = cfg or MiningConfig()
+    movers, static = _movers_static(v, t, cfg)
+    xy, xf = v.xy[t], v.xy_final[t]
+    g, u = goal.point, goal.direction
+    target = static[np.linalg.norm(xy[static] - g, axis=1) <= cfg.goal_px]
+    tool = np.zeros(0, np.int64)
+    if len(movers):
+        dT = np.linalg.norm(xf[movers] - g, axis=1)
+        best = float(dT.min())
+        if best <= cfg.tool_px:
+            tool = movers[dT <= best + cfg.tool_slack_px]
+    if not len(tool):
+        tool = _tool_by_rigid_motion(v, t, movers, g, cfg)
+    s, off = _along(xf[movers], g, u) if len(movers) else (np.zeros(0), np.zeros(0))
+    on_tool = movers[(off <= cfg.axis_px) & (s >= -cfg.axis_px) & (s <= cfg.axis_len_px)]
+    s2, off2 = _along(xy[static], g, u) if len(static) else (np.zeros(0), np.zeros(0))
+    on_target = static[(off2 <= cfg.target_axis_px) & (s2 <= cfg.goal_px)
+                       & (s2 >= -cfg.target_len_px)]
+    tl = _pairs(on_tool, xf, min_line_length)
+    if len(tl):  # the line itself ends parallel to the axis, not just its two points near it
+        d = xf[tl[:, 1]] - xf[tl[:, 0]]
+        cos = np.abs(d @ u) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        tl = tl[cos >= np.cos(np.radians(cfg.parallel_deg))]
+    gl = _pairs(on_target, xy, min_line_length)
+    if len(gl) and len(target):  # the target line starts at the goal point (the nail's top)
+        gl = gl[np.isin(gl, target).any(axis=1)]
+    return FrameLabels(np.sort(tool).astype(np.int64), np.sort(target).astype(np.int64),
+                       tl, gl)

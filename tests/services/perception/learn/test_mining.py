@@ -1,0 +1,58 @@
+"""The demonstrations' agreed answer, on the synthetic scenes (truth only checks it)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from covgs_perception.learn import data, evaluate, mining
+from synth import SynthDataset
+
+
+@pytest.fixture(scope="module")
+def videos(tmp_path_factory: pytest.TempPathFactory) -> list[data.PreparedVideo]:
+    cache = str(tmp_path_factory.mktemp("cache"))
+    out: list[data.PreparedVideo] = []
+    for i, h in enumerate("AB"):
+        ds = data.open_dataset(SynthDataset(h, 3, length=32, seed=i))
+        out += data.prepare_dataset(ds, i, data.PrepConfig(96, 16, 2, 2, (4, 3)), cache)
+    return out
+
+
+def test_config_validation_names_the_field() -> None:
+    with pytest.raises(ValueError, match="goal_px"):
+        mining.MiningConfig(goal_px=0)
+
+
+def test_goal_is_the_nail_top_and_the_axis_points_up(videos: list[data.PreparedVideo]) -> None:
+    goals = mining.find_goals(videos)
+    assert set(goals) == {"cam0"}
+    g = goals["cam0"]
+    nail_top = np.array([320 * 0.55, 240 * 0.62])  # where synth puts it, never read by mining
+    assert np.linalg.norm(g.point - nail_top) < 4.0, g.point
+    assert g.direction[1] < -np.cos(np.radians(6)), g.direction  # up the head, within 6 deg
+    assert set(g.votes) == {"A", "B"} and min(g.votes.values()) >= 1
+
+
+def test_frame_labels_are_mostly_right(videos: list[data.PreparedVideo]) -> None:
+    goals = mining.find_goals(videos)
+    ds = {i: SynthDataset(h, 3, length=32, seed=i) for i, h in enumerate("AB")}
+    hits: dict[str, list[bool]] = {"tool": [], "target": []}
+    labelled = 0
+    frames = 0
+    for v in videos:
+        truths = [f.truth for f in ds[v.dataset].frames(v.episode)]
+        K = ds[v.dataset].cameras[0].K
+        for t in range(int(0.8 * v.n_frames)):
+            lab = mining.frame_labels(v, t, goals[v.camera], 12.0)
+            tr = truths[int(v.frame[t])]
+            frames += 1
+            labelled += bool(len(lab.tool) and len(lab.target))
+            hits["tool"] += [evaluate.point_ok(v.xy[t, i], tr, "cam0", K, "hammer.face_center")
+                             for i in lab.tool]
+            hits["target"] += [evaluate.point_ok(v.xy[t, i], tr, "cam0", K, "nail.top")
+                               for i in lab.target]
+            assert lab.tool_lines.shape[1:] == (2,) and lab.target_lines.shape[1:] == (2,)
+            assert (lab.tool_lines[:, 0] < lab.tool_lines[:, 1]).all()
+    assert labelled >= 0.3 * frames, (labelled, frames)
+    for side, h in hits.items():
+        assert len(h) and np.mean(h) >= 0.7, (side, np.mean(h) if h else None)
