@@ -48,10 +48,12 @@ class Preset:
     trials: int
     bc_demos: int  # scripted robot demonstrations per training hammer, for behaviour cloning
     bc_epochs: int
-    trial_size: tuple[int, int]  # camera resolution of the trials' simulator
+    trial_size: tuple[int, int]  # camera resolution of the baselines' and oracle's trials
     max_sim_time: float  # simulated seconds a trial may take (success must come within 60)
     hyperparameters: dict[str, Any] = field(default_factory=dict)
 
+
+DEMO_SIZE = (640, 480)  # the human demonstrations and evaluation videos (the recorder's default)
 
 PRESETS = {
     "quick": Preset(demos_per_hammer=4, demo_frames=(60, 90), eval_videos=2, eval_frames=(60, 80),
@@ -113,7 +115,8 @@ def record_all(st: Stages, preset: Preset, data: Path, seed: int) -> tuple[list[
             st.run(f"record-human-{h}", covgs(
                 "demos", "record", "--hammer", h, "--episodes", str(preset.demos_per_hammer),
                 "--out", str(d), "--seed", str(seed + 100 * i),
-                "--min-frames", str(preset.demo_frames[0]), "--max-frames", str(preset.demo_frames[1])))
+                "--min-frames", str(preset.demo_frames[0]), "--max-frames", str(preset.demo_frames[1]),
+                "--width", str(DEMO_SIZE[0]), "--height", str(DEMO_SIZE[1])))
         human.append(d)
     for i, h in enumerate(HAMMERS_ALL):
         d = data / f"eval-{h}"
@@ -122,7 +125,8 @@ def record_all(st: Stages, preset: Preset, data: Path, seed: int) -> tuple[list[
             st.run(f"record-eval-{h}", covgs(
                 "demos", "record", "--robot", "--random-motion", "--hammer", h,
                 "--episodes", str(preset.eval_videos), "--out", str(d), "--seed", str(seed + 7000 + 100 * i),
-                "--min-frames", str(preset.eval_frames[0]), "--max-frames", str(preset.eval_frames[1])))
+                "--min-frames", str(preset.eval_frames[0]), "--max-frames", str(preset.eval_frames[1]),
+                "--width", str(DEMO_SIZE[0]), "--height", str(DEMO_SIZE[1])))
         robot.append(d)
     return human, robot
 
@@ -306,8 +310,9 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
                    ("oracle", ["--errors", "oracle"])]
         if not ns.skip_baselines:
             methods += prepare_baselines(st, preset, out, ns.seed)
-        w, h = preset.trial_size
         for name, extra in methods:
+            # the learned system sees the resolution it learned from (the demonstrations')
+            w, h = DEMO_SIZE if name == "learned" else preset.trial_size
             j = out / f"trials-{name}.json"
             argv = covgs("eval", "trials", *extra, "--hammers", ",".join(HAMMERS_ALL),
                          "--trials", str(trials), "--seed", str(ns.seed + 500), "--json", str(j),

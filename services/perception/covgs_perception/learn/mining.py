@@ -11,7 +11,8 @@ This module computes that agreement once per camera (the demonstrations of one c
 its view of the scene), then the per-frame answer the objective's cross-entropy is trained
 towards (:func:`frame_labels`).
 
-Definitions (pixels; one camera; ``t`` a kept frame, ``T`` the video's last frame):
+Definitions (one camera; ``t`` a kept frame, ``T`` the video's last frame; pixel lengths
+(:class:`MiningConfig`) chosen for 640 x 480 images):
 
 * mover: a feature tracked to ``T`` that moves at least ``move_px`` on the way (the tool);
 * static: a feature that moves less than ``static_px`` from ``t`` to ``t + Delta`` (the
@@ -32,6 +33,7 @@ target line lies along ``-u`` from ``g``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import cv2
@@ -66,6 +68,24 @@ class MiningConfig:
                 raise ValueError(f"MiningConfig.{name} must be positive")
         if self.top_pairs < 1 or self.cell_px < 1 or self.angle_bins < 8:
             raise ValueError("MiningConfig.top_pairs, cell_px >= 1 and angle_bins >= 8")
+
+    def scaled(self, f: float) -> MiningConfig:
+        """The pixel lengths times ``f`` (an image of another resolution of the same view),
+        none under 4 px or its own value: keypoints are not located better than that."""
+        if abs(f - 1.0) < 1e-9:
+            return self
+        px = {k: max(getattr(self, k) * f, min(getattr(self, k), 4.0)) for k in PIXEL_FIELDS}
+        return dataclasses.replace(self, cell_px=max(1, round(self.cell_px * f)), **px)
+
+
+PIXEL_FIELDS = ("move_px", "goal_px", "tool_px", "tool_slack_px", "axis_px", "target_axis_px",
+                "axis_len_px", "target_len_px", "rigid_px", "rigid_match_px")
+
+
+def scale_for(size: tuple[int, int]) -> float:
+    """The factor from the 640 x 480 that :class:`MiningConfig`'s lengths are given for to an
+    image of ``size`` of the same camera view (by the diagonal)."""
+    return float(np.hypot(*size)) / 800.0
 
 
 @dataclass

@@ -70,7 +70,7 @@ class TrainConfig:
 
     task: str = "hammering"
     seed: int = 0
-    steps: int = 1500  # optimisation steps in all, order and similarity steps together
+    steps: int = 900  # optimisation steps in all, order and similarity steps together
     n1: int = 20  # order steps per cycle
     n2: int = 5  # similarity steps per cycle (on the clone)
     beta: float = 0.9  # momentum blend theta <- beta theta + (1 - beta) theta_sim
@@ -83,7 +83,7 @@ class TrainConfig:
     sim_batch_frames: int = 8  # similarity steps: frames per step, across objects
     max_keypoints: int = 800  # per training frame
     patch_size: int = 16
-    frame_stride: int = 2
+    frame_stride: int = 4  # every 4th frame: 5 per second of a 20 fps demonstration
     track_delta: int = 2
     hidden: int = 32
     z_dim: int = 16
@@ -115,6 +115,9 @@ class TrainConfig:
     lambda_node: float = 1.0  # agreement: the node and line scorers' own cross-entropy
     pos_per_role: int = 8  # agreement: positive parts per role added to a frame's candidates
     train_keypoints: int = 320  # agreement: features of a frame per order step (0: all)
+    prep_workers: int = 2  # processes that prepare dataset folders (1: in this process)
+    mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
+    # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
     # an ORB keypoint quota per image tile (None: the strongest corners of the whole image)
     checkpoint_every: int = 100
@@ -156,6 +159,10 @@ class TrainConfig:
         need(self.lambda_move >= 0, "lambda_move", "must be >= 0")
         need(self.targets in TARGETS, "targets", f"must be one of {', '.join(TARGETS)}")
         need(self.lambda_node >= 0, "lambda_node", "must be >= 0")
+        need(isinstance(self.prep_workers, int) and self.prep_workers >= 1, "prep_workers",
+             "must be an integer >= 1")
+        need(self.mining_scale is None or self.mining_scale > 0, "mining_scale",
+             "must be None or positive")
         need(isinstance(self.pos_per_role, int) and self.pos_per_role >= 1, "pos_per_role",
              "must be an integer >= 1")
         need(isinstance(self.train_keypoints, int) and self.train_keypoints >= 0,
@@ -213,6 +220,7 @@ class _Pool:
     until: float = 1.0  # frames in this first share of each video (the end is still: no order)
     goals: dict[str, mining.Goal] = field(default_factory=dict)  # agreement targets only
     min_line_length: float = 12.0
+    mining_cfg: mining.MiningConfig = field(default_factory=mining.MiningConfig)
     _labels: dict[tuple[int, int], mining.FrameLabels] = field(default_factory=dict)
 
     def labels(self, ref: _FrameRef) -> mining.FrameLabels | None:
@@ -222,7 +230,8 @@ class _Pool:
             return None
         key = (ref.video, ref.t)
         if key not in self._labels:
-            self._labels[key] = mining.frame_labels(v, ref.t, goal, self.min_line_length)
+            self._labels[key] = mining.frame_labels(v, ref.t, goal, self.min_line_length,
+                                                    self.mining_cfg)
         return self._labels[key]
 
     def __post_init__(self) -> None:
@@ -410,8 +419,7 @@ def _with_positives(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns
 
 
 def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
-                 xy: np.ndarray, cand: Candidates, parts: list[np.ndarray]
-                 ) -> list[torch.Tensor]:
+                 xy: np.ndarray, cand: Candidates, parts: list[np.ndarray]) -> list[torch.Tensor]:
     """The node scorer over every feature of the frame, and the line scorer over the frame's
     candidate and positive lines, each towards the demonstration's parts."""
     losses = []
@@ -526,19 +534,24 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     opened = [data.open_dataset(d) for d in datasets]
     if not opened:
         raise ValueError("train needs at least one dataset")
+    _prepare_in_parallel(datasets, config, cb)
     videos: list[data.PreparedVideo] = []
     for i, od in enumerate(opened):
         videos += data.prepare_dataset(od, i, config.prep_config(), config.cache_dir,
                                        log=(cb.on_log if cb else None))
     goals: dict[str, mining.Goal] = {}
+    mcfg_px = mining.MiningConfig()
     if config.targets == "agreement":
-        goals = mining.find_goals(videos)
+        f = (config.mining_scale if config.mining_scale is not None
+             else mining.scale_for(videos[0].size))
+        mcfg_px = mcfg_px.scaled(f)
+        goals = mining.find_goals(videos, mcfg_px)
         for cam, g in goals.items():
             _log(cb, f"demonstrations agree on camera {cam}: goal point "
                      f"({g.point[0]:.1f}, {g.point[1]:.1f}) px, axis direction "
                      f"({g.direction[0]:.3f}, {g.direction[1]:.3f})")
     pool = _Pool(videos, until=config.train_until, goals=goals,
-                 min_line_length=config.min_line_length)
+                 min_line_length=config.min_line_length, mining_cfg=mcfg_px)
     n_obj = len(pool.by_object)
     _log(cb, f"{len(pool.refs)} training frames from {len(videos)} videos, "
              f"objects {sorted(pool.by_object)}; data ready in {time.monotonic() - t_start:.1f}s")
@@ -620,6 +633,32 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
         save_ckpt(config.steps)
     _log(cb, f"wrote {out} in {metrics['train_seconds']:.0f}s")
     return TrainResult(out, metrics, config.steps, metrics["train_seconds"], curves)
+
+
+def _prepare_one(path: str, cfg: data.PrepConfig, cache_dir: str | None) -> str:
+    import cv2
+
+    cv2.setNumThreads(1)
+    data.prepare_dataset(data.open_dataset(path), 0, cfg, cache_dir)
+    return path
+
+
+def _prepare_in_parallel(datasets: list[Any], config: TrainConfig,
+                         cb: TrainCallbacks | None) -> None:
+    """Fill the preparation cache of dataset folders in ``prep_workers`` processes (the
+    preparation is per video and CPU-bound; the training itself then reads the cache)."""
+    paths = [str(d) for d in datasets if isinstance(d, str | Path)]
+    if config.prep_workers < 2 or len(paths) < 2:
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = min(config.prep_workers, len(paths))
+    _log(cb, f"preparing {len(paths)} datasets in {workers} processes")
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+        for done in ex.map(_prepare_one, paths, [config.prep_config()] * len(paths),
+                           [config.cache_dir] * len(paths)):
+            _log(cb, f"prepared {done}")
 
 
 def _order_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: TrainConfig,

@@ -69,9 +69,11 @@ def test_deterministic_stop_and_resume(tmp_path: Path, cache_dir: str) -> None:
 def test_tiny_training_lowers_the_objective_and_beats_random(tmp_path: Path,
                                                               cache_dir: str) -> None:
     data = [SynthDataset(h, 3, length=32, seed=i) for i, h in enumerate("AB")]
-    # enough keypoints that the small synthetic faces get one in most frames
+    # enough keypoints that the small synthetic faces get one in most frames; the synthetic
+    # scene draws its objects at the simulator's 640 x 480 pixel sizes (mining_scale 1)
     cfg = TrainConfig.from_dict({**SMALL, "steps": 90, "cache_dir": cache_dir, "seed": 0,
-                                 "max_keypoints": 96, "run_keypoints": 120})
+                                 "max_keypoints": 96, "run_keypoints": 120,
+                                 "mining_scale": 1.0})
     hist: dict[str, list[float]] = {}
     res = train(cfg, data, tmp_path / "m.pt",
                 TrainCallbacks(on_metric=lambda k, v, s: hist.setdefault(k, []).append(v)))
