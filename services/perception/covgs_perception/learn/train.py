@@ -70,7 +70,7 @@ class TrainConfig:
 
     task: str = "hammering"
     seed: int = 0
-    steps: int = 900  # optimisation steps in all, order and similarity steps together
+    steps: int = 600  # optimisation steps in all, order and similarity steps together
     n1: int = 20  # order steps per cycle
     n2: int = 5  # similarity steps per cycle (on the clone)
     beta: float = 0.9  # momentum blend theta <- beta theta + (1 - beta) theta_sim
@@ -114,7 +114,8 @@ class TrainConfig:
     # softmax of each frame's own instance costs (objectives.order_loss)
     lambda_node: float = 1.0  # agreement: the node and line scorers' own cross-entropy
     pos_per_role: int = 8  # agreement: positive parts per role added to a frame's candidates
-    train_keypoints: int = 320  # agreement: features of a frame per order step (0: all)
+    train_keypoints: int = 0  # agreement: features of a frame per order step (0: all; a
+    # subset of 320 runs 1.7x faster, but its runs vary more with the seed)
     prep_workers: int = 2  # processes that prepare dataset folders (1: in this process)
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
