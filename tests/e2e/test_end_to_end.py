@@ -31,11 +31,12 @@ httpx = pytest.importorskip("httpx")
 W, H = 160, 120  # small frames: every process here pays per pixel
 #: a small model and a run of some seconds; the keys are TrainConfig's
 #: (covgs_perception.learn.train). 150 steps: a model of 24 steps selects features nearly at
-#: random from frame to frame (ConAcc 0.5 on robot videos), and no controller can servo that
+#: random from frame to frame (ConAcc 0.5 on robot videos), and no controller can servo that;
+#: every second frame of these 30-40 frame demonstrations (the default 4 leaves too few)
 TINY = {"steps": 150, "n1": 3, "n2": 1, "batch_frames": 2, "sim_batch_frames": 2,
         "max_keypoints": 32, "hidden": 8, "z_dim": 4, "checkpoint_every": 100, "threads": 1,
         "run_keypoints": 48, "run_nodes": 8, "run_lines": 8, "train_nodes": 8, "train_lines": 8,
-        "explore_nodes": 4, "explore_lines": 4}
+        "explore_nodes": 4, "explore_lines": 4, "frame_stride": 2}
 
 
 @pytest.fixture

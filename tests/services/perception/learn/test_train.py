@@ -14,7 +14,7 @@ from synth import SynthDataset
 
 SMALL = {"batch_frames": 4, "sim_batch_frames": 4, "max_keypoints": 48, "train_nodes": 8,
          "explore_nodes": 8, "train_lines": 8, "explore_lines": 8, "run_keypoints": 60,
-         "run_nodes": 12, "run_lines": 16, "n1": 4, "n2": 2}
+         "run_nodes": 12, "run_lines": 16, "n1": 4, "n2": 2, "frame_stride": 2}
 
 
 def test_config_validates_and_names_the_field() -> None:
