@@ -44,14 +44,16 @@ def _cli(*args: str) -> list[str]:
 
 
 def _untrained_model(path: Path, task: str) -> str:
-    """An untrained model of the default architecture and run-time sizes (the learning
-    library's ModelConfig defaults): selection costs what it costs with a trained model."""
+    """An untrained model of the architecture and run-time sizes that training writes by
+    default (``TrainConfig().model_config()``: 800 keypoints on a grid): selection costs what
+    it costs with a trained model."""
     from covgs_shared.task import load_task
 
-    from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions, new_info
+    from covgs_perception.learn.model import TaskModel, build_functions, new_info
+    from covgs_perception.learn.train import TrainConfig
 
     spec = load_task(task)
-    cfg = ModelConfig()
+    cfg = TrainConfig().model_config()
     TaskModel(spec, cfg, build_functions(spec, cfg), new_info({"untrained": True})).save(path)
     return str(path)
 
