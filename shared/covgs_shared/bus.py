@@ -175,13 +175,17 @@ class TypedPublisher(Generic[M]):
     """Publishes messages of one type; fills ``seq`` (and ``stamp`` when left at 0)."""
 
     def __init__(self, session: zenoh.Session, key: str, cls: type[M], counters: Counters,
-                 express: bool = False) -> None:
+                 express: bool = False, block: bool = False) -> None:
         self.key = key
         self.cls = cls
         self._counters = counters
+        # DROP: a stream's newest sample matters, not every one; BLOCK for streams whose every
+        # sample is wanted (two large images in a row otherwise lose the second one when the
+        # queue is full)
         self._pub = session.declare_publisher(
             key,
-            congestion_control=zenoh.CongestionControl.DROP,
+            congestion_control=(zenoh.CongestionControl.BLOCK if block
+                                else zenoh.CongestionControl.DROP),
             express=express,
         )
         self._seq = 0
@@ -316,8 +320,9 @@ class Node:
             )
         self.publish_status()
 
-    def publisher(self, key: str, cls: type[M], express: bool = False) -> TypedPublisher[M]:
-        return TypedPublisher(self.session, key, cls, self.counters, express=express)
+    def publisher(self, key: str, cls: type[M], express: bool = False,
+                  block: bool = False) -> TypedPublisher[M]:
+        return TypedPublisher(self.session, key, cls, self.counters, express=express, block=block)
 
     def subscribe(self, key: str, cls: type[M], callback: Callable[[M, str], None]) -> TypedSubscriber[M]:
         sub = TypedSubscriber(self.session, key, cls, callback, self.counters)

@@ -323,7 +323,9 @@ class PerceptionService:
         for cam, img in fs.images.items():
             pub = self._overlay_pubs.get(cam)
             if pub is None:
-                pub = self.node.publisher(self.node.keys.overlay(cam), Image)
+                # every camera's overlay of a frame set is wanted (a viewer shows them side
+                # by side): the second large image of a burst must not be dropped
+                pub = self.node.publisher(self.node.keys.overlay(cam), Image, block=True)
                 self._overlay_pubs[cam] = pub
             drawn = draw_overlay(rgb[cam], [b for b in blocks if b.camera == cam])
             pub.put(Image(camera=cam, width=img.width, height=img.height, encoding="rgb8",
