@@ -120,8 +120,13 @@ def _movers_static(v: PreparedVideo, t: int, cfg: MiningConfig) -> tuple[np.ndar
     return movers, static
 
 
-def _vote_frames(v: PreparedVideo, cfg: MiningConfig) -> range:
-    return range(max(1, int(cfg.vote_until * v.n_frames)))
+Split = tuple[int, np.ndarray, np.ndarray]  # a voting frame t, its movers, its static features
+
+
+def _vote_splits(v: PreparedVideo, cfg: MiningConfig) -> list[Split]:
+    """(t, movers, static) of the frames that vote (the first ``vote_until`` of the video)."""
+    return [(t, *_movers_static(v, t, cfg)) for t in range(max(1, int(cfg.vote_until
+                                                                      * v.n_frames)))]
 
 
 def find_goals(videos: list[PreparedVideo], cfg: MiningConfig | None = None) -> dict[str, Goal]:
@@ -130,14 +135,14 @@ def find_goals(videos: list[PreparedVideo], cfg: MiningConfig | None = None) -> 
     goals: dict[str, Goal] = {}
     for cam in sorted({v.camera for v in videos}):
         vs = [v for v in videos if v.camera == cam]
+        splits = [(v, _vote_splits(v, cfg)) for v in vs]  # computed once: every vote reads it
         w, h = vs[0].size
         gw, gh = w // cfg.cell_px + 1, h // cfg.cell_px + 1
         objects = sorted({v.hammer for v in vs})
         per_obj = {o: np.zeros((gh, gw), np.float32) for o in objects}
-        for v in vs:
+        for v, sp in splits:
             seen = np.zeros((gh, gw), np.uint8)
-            for t in _vote_frames(v, cfg):
-                movers, static = _movers_static(v, t, cfg)
+            for t, movers, static in sp:
                 if not len(movers) or not len(static):
                     continue
                 xy, xf = v.xy[t], v.xy_final[t]
@@ -153,35 +158,34 @@ def find_goals(videos: list[PreparedVideo], cfg: MiningConfig | None = None) -> 
         score = stack.min(0) + 0.01 * stack.sum(0)
         iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
         g0 = (np.array([ix, iy], np.float64) + 0.5) * cfg.cell_px
-        g = _refine_point(vs, g0, cfg)
-        goals[cam] = Goal(g, _direction(vs, g, cfg, objects),
+        g = _refine_point(splits, g0, cfg)
+        goals[cam] = Goal(g, _direction(splits, g, cfg, objects),
                           {o: float(per_obj[o][iy, ix]) for o in objects})
     return goals
 
 
-def _refine_point(vs: list[PreparedVideo], g0: np.ndarray, cfg: MiningConfig) -> np.ndarray:
+def _refine_point(splits: list[tuple[PreparedVideo, list[Split]]], g0: np.ndarray,
+                  cfg: MiningConfig) -> np.ndarray:
     """The median of the static features near the voted cell (the cell is coarse)."""
     pts = []
-    for v in vs:
-        for t in _vote_frames(v, cfg):
-            _, static = _movers_static(v, t, cfg)
+    for v, sp in splits:
+        for t, _, static in sp:
             p = v.xy[t][static]
             pts.append(p[np.linalg.norm(p - g0, axis=1) <= cfg.goal_px])
     allp = np.concatenate(pts) if pts else np.zeros((0, 2))
     return np.median(allp, axis=0) if len(allp) else g0
 
 
-def _direction(vs: list[PreparedVideo], g: np.ndarray, cfg: MiningConfig,
-               objects: list[str]) -> np.ndarray:
+def _direction(splits: list[tuple[PreparedVideo, list[Split]]], g: np.ndarray,
+               cfg: MiningConfig, objects: list[str]) -> np.ndarray:
     """The direction of lines through pairs of movers' final positions that pass by ``g``:
     both silhouette edges of the head end parallel to the target's axis, whatever the yaw
     (an angle from ``g`` to single points would be biased by the head's radius)."""
     bins = cfg.angle_bins
     per_obj = {o: np.zeros(bins) for o in objects}
-    for v in vs:
+    for v, sp in splits:
         seen = np.zeros(bins)
-        for t in _vote_frames(v, cfg):
-            movers, _ = _movers_static(v, t, cfg)
+        for t, movers, _ in sp:
             p = v.xy_final[t][movers]
             p = p[np.linalg.norm(p - g, axis=1) < cfg.axis_len_px]
             if len(p) < 2:
@@ -198,19 +202,19 @@ def _direction(vs: list[PreparedVideo], g: np.ndarray, cfg: MiningConfig,
         seen = seen + 0.5 * (np.roll(seen, 1) + np.roll(seen, -1))
         per_obj[v.hammer] += seen / max(float(seen.sum()), 1.0)  # each demo counts once
     # every object's demonstrations must agree: the geometric mean over objects
-    stack = np.stack([per_obj[o] / max(1, sum(v.hammer == o for v in vs)) for o in objects])
+    stack = np.stack([per_obj[o] / max(1, sum(v.hammer == o for v, _ in splits))
+                      for o in objects])
     score = np.exp(np.log(stack + 1e-6).mean(0))
     angle = (int(np.argmax(score)) + 0.5) / bins * np.pi
     u = np.array([np.cos(angle), np.sin(angle)])
     # towards the tool: the side of g where the movers end
     side = []
-    for v in vs:
-        for t in _vote_frames(v, cfg):
-            movers, _ = _movers_static(v, t, cfg)
+    for v, sp in splits:
+        for t, movers, _ in sp:
             s, off = _along(v.xy_final[t][movers], g, u)
             side.append(s[(off <= cfg.tool_px) & (np.abs(s) < cfg.axis_len_px)])
     sa = np.concatenate(side) if side else np.zeros(0)
-    return u if float(np.median(sa)) >= 0 else -u if len(sa) else u
+    return -u if len(sa) and float(np.median(sa)) < 0 else u
 
 
 def _along(p: np.ndarray, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -408,6 +408,12 @@ def _with_positives(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns
         extra, _ = combine_parts(role_parts[0], role_parts[1])
     else:
         extra, _ = graphs.line_pairs(role_parts[0], role_parts[1])
+    return _add_instances(fn, h0, coords, ns, cand, extra)
+
+
+def _add_instances(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
+                   cand: Candidates, extra: np.ndarray) -> Candidates:
+    """The candidates plus those of ``extra`` (K, k) they do not hold yet, part-scored."""
     if not len(extra):
         return cand
     allinst = np.concatenate([cand.inst, extra])
@@ -455,13 +461,7 @@ def _run_frame(fn: TaskFunction, spec: ConstraintSpec, fr: dict[str, Any], sizes
     if with_signals and mine > 0:
         extra = mine_instances(spec, fn.struct, fr, mine, rng, w, goal_margin,
                                sizes.min_line_length)
-        if len(extra):
-            allinst = np.concatenate([cand.inst, extra])
-            _, first = np.unique(allinst, axis=0, return_index=True)
-            new = np.sort(first[first >= len(cand.inst)]) - len(cand.inst)
-            if len(new):
-                cand = Candidates(np.concatenate([cand.inst, extra[new]]), torch.cat(
-                    [cand.part, _part_scores(fn, h0, fr["coords"], ns, extra[new])]))
+        cand = _add_instances(fn, h0, fr["coords"], ns, cand, extra)
     if len(cand.inst) < 2:
         return None
     b, z = fn.score(h0, fr["coords"], cand)
