@@ -56,6 +56,11 @@ PROPS = ASSETS / "props"
 IIWA_MAX_VELOCITY = np.radians([85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0])
 #: Distance from the flange to the handle axis along the approach direction (palm + fingers).
 GRIP_DEPTH = 0.075
+# Human mode: the arm stands in its work cell, leaning away from the nail, as the paper's
+# robot-camera-demonstrator setup has it. Its base and lower links are in view, so the
+# demonstrations show the robot as still background (a learner that never saw it takes
+# the black base for a hammer head on the robot's videos).
+PARK_Q = np.array([2.6, 0.3, 0.0, -1.6, 0.0, 1.0, 0.0])
 _FAR_AWAY = (0.0, 0.0, -50.0)  # beyond every far plane: hidden bodies cost the renderer nothing
 
 
@@ -442,11 +447,16 @@ class Scene:
     def _update_attached(self) -> None:
         if self.mode != "robot":
             return
-        T_world_flange = self._flange_pose()
+        T_world_flange = self._place_gripper()
         self._T_world_tool = T_world_flange @ self._T_flange_tool
         self._set_pose("hammer", *matrix_pose(self._T_world_tool))
+
+    def _place_gripper(self) -> np.ndarray:
+        """Gripper parts onto the flange; returns T_world_flange."""
+        T_world_flange = self._flange_pose()
         for part in self._gripper:
             self._set_pose(part.role, *matrix_pose(T_world_flange @ part.T_frame_part))
+        return T_world_flange
 
     def _place_hand(self) -> None:
         T_world_grip = self._T_world_tool @ T_tool_grip(self.hammer_spec, self.grasp)
@@ -511,17 +521,18 @@ class Scene:
         self._update_attached()
 
     def set_mode(self, mode: str) -> None:
-        """``robot``: the arm holds the hammer. ``human``: the arm is gone, a hand holds the
-        hammer, and :meth:`set_tool_pose` moves it."""
+        """``robot``: the arm holds the hammer. ``human``: the arm stands still at
+        :data:`PARK_Q` (empty gripper), a hand holds the hammer, and :meth:`set_tool_pose`
+        moves it. Going back to ``robot`` leaves the arm where it is (see :meth:`reset`)."""
         if mode not in ("robot", "human"):
             raise ValueError("mode is robot or human")
         self.mode = mode
-        self._set_hidden("robot", mode == "human")
-        self._set_hidden("gripper", mode == "human")
         self._set_hidden("hand", mode == "robot")
         if mode == "robot":
             self._update_attached()
         else:
+            self._set_q(np.clip(PARK_Q, self.lower, self.upper))
+            self._place_gripper()
             self._place_hand()
 
     def set_tool_pose(self, T_world_tool: np.ndarray) -> None:
@@ -634,7 +645,9 @@ class Scene:
         return rgba, depth, seg
 
     def _static_roles(self) -> list[str]:
-        return [r for r in self._roles if r in ("table", "nail") or r.startswith("prop.")]
+        still = ("table", "nail", "robot") if self.mode == "human" else ("table", "nail")
+        return [r for r in self._roles if r in still or r.startswith("prop.")
+                or (self.mode == "human" and r.startswith("gripper."))]
 
     def _render_camera(self, cam: CameraInfo, flags: int, out: np.ndarray | None = None) -> Any:
         """RGB of one camera, into ``out`` when given.
@@ -648,7 +661,8 @@ class Scene:
             rgba, depth, seg = self._draw(cam, flags)
             return cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), depth, seg
         static = self._static_roles()
-        key = repr([self._poses.get(r) for r in static])
+        key = repr([self._poses.get(r) for r in static]
+                   + ([self._q.tolist()] if "robot" in static else []))
         cached = self._static_cache.get(cam.name)
         if cached is None or cached[0] != key:
             moving = [r for r in self._roles if r not in static and r in self._poses]
@@ -702,11 +716,13 @@ class Scene:
 
     def _moving_spheres(self) -> list[tuple[np.ndarray, float]]:
         out = []
+        arm_moves = self.mode == "robot" and "robot" not in self._hidden
         for role, radius in self._sphere_radius.items():
-            if role.split(".")[0] in self._hidden or role not in self._poses:
+            group = role.split(".")[0]
+            if group in self._hidden or role not in self._poses or (group == "gripper" and not arm_moves):
                 continue
             out.append((np.asarray(self._poses[role][0]), radius))
-        if "robot" not in self._hidden:
+        if arm_moves:
             for link in range(-1, p.getNumJoints(self.robot, **self._c)):
                 a, b = (np.asarray(v) for v in p.getAABB(self.robot, link, **self._c))
                 out.append(((a + b) / 2, float(np.linalg.norm(b - a)) / 2 + 0.01))

@@ -9,7 +9,7 @@ import numpy as np
 import pybullet as p
 import pytest
 from covgs_sim.cameras import load_cameras, look_at, project
-from covgs_sim.scene import Grasp, Scene
+from covgs_sim.scene import PARK_Q, Grasp, Scene
 
 
 @pytest.fixture(scope="module")
@@ -59,10 +59,36 @@ def test_keypoint_projection_lands_on_rendered_hammer(scene: Scene, pose: str) -
     scene.set_mode("robot")
 
 
+def test_human_mode_shows_the_parked_arm_as_still_background(scene: Scene) -> None:
+    """Demonstrations see the robot standing in its cell (as on the robot's own videos), still
+    while the hand moves the hammer, and with no hammer in its gripper."""
+    scene.reset(3)
+    scene.set_mode("human")
+    np.testing.assert_allclose(scene.q(), np.clip(PARK_Q, scene.lower, scene.upper))
+    robot = scene.body_ids()["robot"]
+    shots = []
+    for dz in (0.10, 0.20):
+        T = scene.goal_pose(0.3)
+        T[:3, 3] += [0.0, 0.0, dz]
+        scene.set_tool_pose(T)
+        shots.append(scene.render_masks())
+    ids = scene.body_ids()
+    held = [ids[r] for r in ids if r == "hammer" or r.startswith("hand.")]
+    for cam in shots[0]:
+        obj0, obj1 = ((m[cam] & ((1 << 24) - 1)) for m in shots)
+        arm0, arm1 = obj0 == robot, obj1 == robot
+        assert arm0.sum() > 2000, f"the arm's base should be in view of {cam}"
+        free = ~(np.isin(obj0, held) | np.isin(obj1, held))  # where the held hammer occludes nothing
+        np.testing.assert_array_equal(arm0[free], arm1[free])
+    T_world_flange = scene._fk_flange(scene.q())
+    assert np.linalg.norm(T_world_flange[:3, 3] - scene.T_world_tool[:3, 3]) > 0.3
+    scene.set_mode("robot")
+
+
 def test_projection_is_pixel_exact(scene: Scene) -> None:
     """A small sphere at a known world point: its mask centroid is its projection."""
     scene.reset(3)
-    scene.set_mode("human")  # no arm, and the hammer out of view: nothing in front of the sphere
+    scene.set_mode("human")  # the arm parked, the hammer out of view: nothing in front of the sphere
     T_away = np.eye(4)
     T_away[:3, 3] = [0.0, 0.0, 5.0]
     scene.set_tool_pose(T_away)
