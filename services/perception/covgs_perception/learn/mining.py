@@ -23,9 +23,11 @@ Definitions (one camera; ``t`` a kept frame, ``T`` the video's last frame; pixel
 * goal point ``g``: the location most often among the targets of the ``top_pairs`` best pairs
   of a frame, counted per demonstration (once each) and taken as the minimum over objects (the
   target must agree for every hammer);
-* goal direction ``u``: the unit direction from ``g`` in which the movers' final positions
-  gather (the tool's axis ends on the target's axis, whatever the yaw of the hammer; the
-  handle's direction changes with it), again the minimum over objects of per-demo votes.
+* goal direction ``u``: the direction of lines through pairs of movers' final positions that
+  pass by ``g`` (the head's edges end parallel to the target's axis, whatever the yaw of the
+  hammer; the handle's direction changes with it), voted by the frames of the final approach
+  (``axis_from`` to ``axis_until`` of each video, once per demonstration), the geometric mean
+  over objects.
 
 Convention: ``u`` points from the target towards the tool side (up the hammer's head); the
 target line lies along ``-u`` from ``g``.
@@ -47,7 +49,10 @@ class MiningConfig:
     move_px: float = 15.0  # a mover travels at least this far until the end
     static_px: float = 0.7  # a static feature moves less than this over t -> t + Delta
     top_pairs: int = 5  # pairs of a frame whose targets vote for the goal point
-    vote_until: float = 0.6  # frames in this first share of a video vote
+    vote_until: float = 0.6  # frames in this first share of a video vote for the goal point
+    axis_from: float = 0.6  # frames in this share of a video vote for the axis direction:
+    axis_until: float = 0.9  # the final approach, whose short tracks stay on the hammer (long
+    # ones from the start drift onto the hand and the background; the direction was 13 deg off)
     cell_px: int = 2  # vote grid cell
     goal_px: float = 5.0  # target features within this of g
     tool_px: float = 15.0  # the tool feature ends at most this far from g
@@ -66,6 +71,8 @@ class MiningConfig:
                      "target_len_px", "vote_until"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MiningConfig.{name} must be positive")
+        if not 0.0 <= self.axis_from < self.axis_until <= 1.0:
+            raise ValueError("MiningConfig needs 0 <= axis_from < axis_until <= 1")
         if self.top_pairs < 1 or self.cell_px < 1 or self.angle_bins < 8:
             raise ValueError("MiningConfig.top_pairs, cell_px >= 1 and angle_bins >= 8")
 
@@ -123,10 +130,14 @@ def _movers_static(v: PreparedVideo, t: int, cfg: MiningConfig) -> tuple[np.ndar
 Split = tuple[int, np.ndarray, np.ndarray]  # a voting frame t, its movers, its static features
 
 
-def _vote_splits(v: PreparedVideo, cfg: MiningConfig) -> list[Split]:
-    """(t, movers, static) of the frames that vote (the first ``vote_until`` of the video)."""
-    return [(t, *_movers_static(v, t, cfg)) for t in range(max(1, int(cfg.vote_until
-                                                                      * v.n_frames)))]
+def _vote_splits(v: PreparedVideo, cfg: MiningConfig, start: float = 0.0,
+                 until: float | None = None) -> list[Split]:
+    """(t, movers, static) of the frames that vote: those in the share [start, until) of the
+    video (default: the first ``vote_until``), at least one."""
+    n = v.n_frames
+    t0 = min(int(start * n), n - 1)
+    t1 = max(t0 + 1, int((cfg.vote_until if until is None else until) * n))
+    return [(t, *_movers_static(v, t, cfg)) for t in range(t0, min(t1, n))]
 
 
 def find_goals(videos: list[PreparedVideo], cfg: MiningConfig | None = None) -> dict[str, Goal]:
@@ -159,7 +170,11 @@ def find_goals(videos: list[PreparedVideo], cfg: MiningConfig | None = None) -> 
         iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
         g0 = (np.array([ix, iy], np.float64) + 0.5) * cfg.cell_px
         g = _refine_point(splits, g0, cfg)
-        goals[cam] = Goal(g, _direction(splits, g, cfg, objects),
+        late = [(v, _vote_splits(v, cfg, cfg.axis_from, cfg.axis_until)) for v in vs]
+        if not all(any(len(mv) >= 2 for v, sp in late if v.hammer == o for _, mv, _ in sp)
+                   for o in objects):
+            late = splits  # demonstrations whose motion ends early: no final approach to read
+        goals[cam] = Goal(g, _direction(late, g, cfg, objects),
                           {o: float(per_obj[o][iy, ix]) for o in objects})
     return goals
 
