@@ -38,7 +38,8 @@ class Selector(Protocol):
     task: TaskSpec
     info: dict[str, Any]
 
-    def select(self, images: dict[str, np.ndarray], top_p: int = 1) -> list[ConstraintBlock]: ...
+    def select(self, images: dict[str, np.ndarray], top_p: int = 1,
+               stamp: float | None = None) -> list[ConstraintBlock]: ...
 
 
 ModelLoader = Callable[[str], Selector]
@@ -297,7 +298,8 @@ class PerceptionService:
             self.node.counters.inc("frames_without_model")
             return None
         rgb = {cam: np.ascontiguousarray(img.rgb()) for cam, img in fs.images.items()}
-        blocks = model.select(rgb, top_p=self._top_p)
+        # the stamp gives a motion-aware model the time since the previous frame set
+        blocks = model.select(rgb, top_p=self._top_p, stamp=fs.stamp)
         msg = GeometricError(
             task=self.task_name, error=GeometricError.stack(blocks), blocks=blocks,
             image_seq=fs.frame_id, image_stamp=fs.stamp, source="learned", model=model_id(model),

@@ -78,9 +78,10 @@ class PrepConfig:
     frame_stride: int = 2
     track_delta: int = 2
     grid: tuple[int, int] | None = None
+    fine_grid: bool = False
 
     def key(self) -> str:
-        g = f"-g{self.grid[0]}x{self.grid[1]}" if self.grid else ""
+        g = f"-g{self.grid[0]}x{self.grid[1]}{'f' if self.fine_grid else ''}" if self.grid else ""
         return (f"v{PREP_VERSION}-n{self.max_keypoints}-p{self.patch_size}-s{self.frame_stride}"
                 f"-d{self.track_delta}{g}")
 
@@ -102,6 +103,7 @@ class PreparedVideo:
     length: int
     ok_next: np.ndarray
     ok_final: np.ndarray
+    dt_next: float = 0.1  # seconds from a frame to its xy_next (track_delta frames at the fps)
 
     @property
     def n_frames(self) -> int:
@@ -115,7 +117,7 @@ def prepare_video(images: list[np.ndarray], cfg: PrepConfig, extractor: FeatureE
     keep = list(range(0, n_all, cfg.frame_stride))
     if keep[-1] != n_all - 1:
         keep.append(n_all - 1)  # the last frame is where the demonstration ends
-    n, p = cfg.max_keypoints, cfg.patch_size
+    n, p = extractor.capacity, cfg.patch_size
     T = len(keep)
     out: dict[str, np.ndarray] = {
         "xy": np.zeros((T, n, 2), np.float32), "count": np.zeros(T, np.int64),
@@ -182,7 +184,7 @@ EXACT_TRACKING_WORK = 200_000
 def _track_exact(images: list[np.ndarray], keep: list[int], out: dict[str, np.ndarray],
                  cfg: PrepConfig) -> dict[str, np.ndarray]:
     """Each kept frame's keypoints tracked on their own, frame to frame, to the end."""
-    n_all, n = len(images), cfg.max_keypoints
+    n_all, n = len(images), out["xy"].shape[1]
     # pyramidal Lucas-Kanade, chained frame to frame with a forward-backward check: every
     # kept frame's points travel forward until the end (dense DIS flow over-smooths the
     # boundaries of thin moving objects, which is exactly where the tool's corners are)
@@ -307,7 +309,8 @@ def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
     """Every (episode, camera) video of a dataset, prepared or read from the cache."""
     folder = cache_root(cache_dir) / opened.hash / cfg.key()
     folder.mkdir(parents=True, exist_ok=True)
-    extractor = FeatureExtractor(cfg.max_keypoints, cfg.patch_size, grid=cfg.grid)
+    extractor = FeatureExtractor(cfg.max_keypoints, cfg.patch_size, grid=cfg.grid,
+                                 fine=cfg.fine_grid)
     cams = [c.name for c in opened.ds.cameras]
     size_of = {c.name: (int(c.width), int(c.height)) for c in opened.ds.cameras}
     videos: list[PreparedVideo] = []
@@ -331,7 +334,8 @@ def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
                 dataset=index, episode=int(ep.index), camera=cam, hammer=str(ep.hammer),
                 size=size_of[cam], xy=z["xy"], xy_next=z["xy_next"], xy_final=z["xy_final"],
                 count=z["count"], desc=z["desc"], patches=z["patches"], frame=z["frame"],
-                length=int(z["length"]), ok_next=z["ok_next"], ok_final=z["ok_final"]))
+                length=int(z["length"]), ok_next=z["ok_next"], ok_final=z["ok_final"],
+                dt_next=cfg.track_delta / float(opened.ds.fps)))
     return videos
 
 

@@ -178,12 +178,13 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
             trackers = {(cam, i): HandTracker(c) for cam in cams
                         for i, c in enumerate(model.task.constraints)}
             n_ep = int(ep.length)
+            model.reset_motion()
             for fi, fr in enumerate(od.ds.frames(int(ep.index))):
                 if max_frames is not None and fi >= max_frames:
                     break
                 for cam in cams:
                     img = np.asarray(fr.images[cam])
-                    feats = model.features(img)
+                    feats = model.features(img, cam, fi / float(od.ds.fps))
                     sels: list[Selection] = model.select_features(feats, cam)
                     for i, (c, s) in enumerate(zip(model.task.constraints, sels, strict=True)):
                         picks = {

@@ -8,11 +8,13 @@ Shapes:
     xy      (N, 2) float32 pixels
     desc    (N, 32) uint8, the ORB descriptor bytes (256 bits)
     patches (N, P, P, 3) uint8 RGB, centred on the keypoint (border pixels replicated)
+    motion  (N,) float32, :func:`motion_feature` of each keypoint (0 without a previous image)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -29,12 +31,17 @@ class Features:
     desc: np.ndarray
     patches: np.ndarray
     size: tuple[int, int]
+    motion: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
 
     def subset(self, idx: np.ndarray) -> Features:
-        return Features(self.xy[idx], self.desc[idx], self.patches[idx], self.size)
+        m = None if self.motion is None else self.motion[idx]
+        return Features(self.xy[idx], self.desc[idx], self.patches[idx], self.size, m)
+
+    def motion_or_zero(self) -> np.ndarray:
+        return np.zeros(len(self), np.float32) if self.motion is None else self.motion
 
     def coords(self) -> np.ndarray:
         """Normalised coordinates in [-1, 1]: (N, 2) float32."""
@@ -51,7 +58,8 @@ class FeatureExtractor:
     """
 
     def __init__(self, max_keypoints: int = 200, patch_size: int = 16, fast_threshold: int = 12,
-                 oversample: float = 1.5, grid: tuple[int, int] | None = None) -> None:
+                 oversample: float = 1.5, grid: tuple[int, int] | None = None,
+                 fine: bool = False) -> None:
         if max_keypoints < 2:
             raise ValueError("max_keypoints must be at least 2")
         if patch_size < 4 or patch_size % 2:
@@ -59,6 +67,14 @@ class FeatureExtractor:
         self.max_keypoints = max_keypoints
         self.patch_size = patch_size
         self.grid = grid
+        self.fine = bool(fine) and grid is not None
+        # at most this many features per image (the fine tiles' extras are capped at half of
+        # max_keypoints, the weakest dropped; about a quarter are used on the sim's views)
+        self.capacity = max_keypoints + (max_keypoints // 2 if self.fine else 0)
+        # fine: also the strongest corner of every tile of the grid halved, when not already
+        # taken (up to 4 x columns x rows more than max_keypoints). A tile's quota goes to its
+        # strongest corners, which crowd around one structure (a nail's head and the wood
+        # beside it); a half-size tile holds the nail's shaft alone and gives it a corner.
         if grid is not None:
             # a quota per image tile: a strongly textured background (sand, clutter) otherwise
             # takes every keypoint of the budget and small objects such as a nail head get none
@@ -88,14 +104,20 @@ class FeatureExtractor:
         else:
             pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
             order = grid_order(pts, resp, (w, h), self.grid, self.max_keypoints)
+            if self.fine:
+                gx, gy = self.grid
+                extra = grid_order(pts, resp, (w, h), (2 * gx, 2 * gy), 4 * gx * gy, fill=False)
+                extra = extra[~np.isin(extra, order)][: self.capacity - len(order)]
+                order = np.concatenate([order, extra])
         xy = np.array([kps[i].pt for i in order], np.float32).reshape(-1, 2)
         return Features(xy, desc[order], extract_patches(img, xy, self.patch_size), (w, h))
 
 
 def grid_order(xy: np.ndarray, resp: np.ndarray, size: tuple[int, int], grid: tuple[int, int],
-               k: int) -> np.ndarray:
+               k: int, fill: bool = True) -> np.ndarray:
     """Up to ``k`` keypoint indices: the strongest ``k / tiles`` of every tile of a
-    ``grid = (columns, rows)`` partition, then the strongest of the rest. (N, 2), (N,) -> (<=k,)."""
+    ``grid = (columns, rows)`` partition, then (``fill``) the strongest of the rest.
+    (N, 2), (N,) -> (<=k,)."""
     w, h = size
     gx, gy = grid
     tile = (np.minimum(xy[:, 1] * gy // h, gy - 1) * gx
@@ -109,6 +131,8 @@ def grid_order(xy: np.ndarray, resp: np.ndarray, size: tuple[int, int], grid: tu
         rank_in_tile[i] = seen.get(t, 0)
         seen[t] = rank_in_tile[i] + 1
     first = by_resp[rank_in_tile[by_resp] < per]
+    if not fill:
+        return first[:k]
     rest = by_resp[rank_in_tile[by_resp] >= per]
     return np.concatenate([first, rest])[:k]
 
@@ -133,3 +157,43 @@ def extract_patches(image: np.ndarray, xy: np.ndarray, size: int) -> np.ndarray:
 def desc_bits(desc: np.ndarray) -> np.ndarray:
     """ORB bytes -> bits in {-1, 1}: (N, 32) uint8 -> (N, 256) float32."""
     return np.unpackbits(desc, axis=1).astype(np.float32) * 2.0 - 1.0
+
+
+#: the time base of :func:`motion_feature`: a feature's displacement over this many seconds
+MOTION_DT = 0.1
+
+
+def motion_feature(disp_px: np.ndarray, dt: float, size: tuple[int, int]) -> np.ndarray:
+    """How fast features move, as the network sees it: ``log(1 + d)`` with ``d`` the
+    displacement over :data:`MOTION_DT` seconds in pixels of a 640 x 480 view of the scene
+    (so a demonstration at 20 fps and a robot stream at 10 Hz, or another resolution, agree).
+    Non-finite displacements (lost tracks) count as still.
+
+    Shapes: disp_px (N,) pixels over ``dt`` seconds -> (N,) float32.
+    """
+    if dt <= 0:
+        raise ValueError("dt must be positive")
+    scale = float(np.hypot(*size)) / 800.0
+    d = np.where(np.isfinite(disp_px), np.abs(disp_px), 0.0) * (MOTION_DT / dt) / scale
+    return np.log1p(d).astype(np.float32)
+
+
+_LK: dict[str, Any] = {"winSize": (21, 21), "maxLevel": 3,
+                       "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}
+
+
+def displacement_since(prev_gray: np.ndarray, gray: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """How far each keypoint of ``gray`` moved since ``prev_gray``: pyramidal Lucas-Kanade
+    from the current image back to the previous one and forth again (the tracks of the
+    demonstrations are made the same way), NaN where the round trip misses by 1 px or more.
+
+    Shapes: prev_gray, gray (H, W) uint8; xy (N, 2) pixels -> (N,) pixels.
+    """
+    if len(xy) == 0:
+        return np.zeros(0, np.float32)
+    p0 = np.ascontiguousarray(xy, np.float32).reshape(-1, 1, 2)
+    back, st1, _ = cv2.calcOpticalFlowPyrLK(gray, prev_gray, p0, None, **_LK)
+    forth, st2, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, back, None, **_LK)
+    ok = (st1[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm((forth - p0)[:, 0], axis=1) < 1.0)
+    d = np.linalg.norm((back - p0)[:, 0], axis=1)
+    return np.where(ok, d, np.nan).astype(np.float32)

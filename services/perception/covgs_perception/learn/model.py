@@ -10,6 +10,12 @@ task-file order), like :meth:`covgs_shared.task.TaskSpec.truth_blocks`. ``pixels
 top-1 instance's features in graph-node order (lines listed down the image), ``error`` its psi,
 ``scores`` the top-p selection probabilities. A camera image with too few features for any
 instance gives a block whose error and pixels are NaN and whose scores are empty.
+
+A model with ``use_motion`` keeps each camera's previous image: give the images' ``stamp``
+(seconds) to :meth:`TaskModel.select` so that the features' speeds are right at any frame
+rate; without one, calls are taken as :data:`~covgs_perception.learn.features.MOTION_DT`
+apart. A stamp that goes back, or one more than ``MOTION_MAX_GAP`` after the previous image,
+starts the camera afresh (every feature still), as does :meth:`TaskModel.reset_motion`.
 """
 
 from __future__ import annotations
@@ -20,16 +26,25 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
 
+import cv2
 import numpy as np
 import torch
 from covgs_shared.messages import ConstraintBlock
 from covgs_shared.task import ConstraintSpec, TaskSpec
 
 from covgs_perception.learn import graphs
-from covgs_perception.learn.features import FeatureExtractor, Features, desc_bits
+from covgs_perception.learn.features import (
+    MOTION_DT,
+    FeatureExtractor,
+    Features,
+    desc_bits,
+    displacement_since,
+    motion_feature,
+)
 from covgs_perception.learn.nn import PruneSizes, TaskFunction
 
 FORMAT = "covgs-task-model/1"
+MOTION_MAX_GAP = 1.0  # seconds: an older previous image says nothing about the motion now
 
 
 @dataclass
@@ -47,6 +62,8 @@ class ModelConfig:
     run_lines: int = 32
     min_line_length: float = 12.0
     grid: tuple[int, int] | None = None  # ORB quota per tile (columns, rows); None: global
+    fine_grid: bool = False  # and one corner per tile of the grid halved (FeatureExtractor)
+    use_motion: bool = False  # a node input: how fast the feature moves (needs image history)
 
 
 @dataclass
@@ -79,14 +96,16 @@ class Selection:
 
 def build_functions(task: TaskSpec, cfg: ModelConfig) -> torch.nn.ModuleList:
     return torch.nn.ModuleList([
-        TaskFunction(c.kind, cfg.hidden, cfg.z_dim, cfg.mp_steps, cfg.use_desc, cfg.use_coords)
+        TaskFunction(c.kind, cfg.hidden, cfg.z_dim, cfg.mp_steps, cfg.use_desc, cfg.use_coords,
+                     cfg.use_motion)
         for c in task.constraints
     ])
 
 
-def feature_tensors(feats: Features) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def feature_tensors(feats: Features
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     return (torch.from_numpy(feats.patches), torch.from_numpy(desc_bits(feats.desc)),
-            torch.from_numpy(feats.coords()))
+            torch.from_numpy(feats.coords()), torch.from_numpy(feats.motion_or_zero()))
 
 
 class TaskModel:
@@ -100,22 +119,44 @@ class TaskModel:
         self._fns: list[TaskFunction] = [cast(TaskFunction, f) for f in functions]
         self.info: dict[str, Any] = dict(info or {})
         self.extractor = FeatureExtractor(cfg.run_keypoints, cfg.patch_size,
-                                          grid=tuple(cfg.grid) if cfg.grid else None)
+                                          grid=tuple(cfg.grid) if cfg.grid else None,
+                                          fine=cfg.fine_grid)
         self.sizes = PruneSizes(nodes=cfg.run_nodes, lines=cfg.run_lines,
                                 min_line_length=cfg.min_line_length)
+        self._previous: dict[str, tuple[float | None, np.ndarray]] = {}
 
-    def features(self, image: np.ndarray) -> Features:
-        return self.extractor(image)
+    def features(self, image: np.ndarray, camera: str = "", stamp: float | None = None
+                 ) -> Features:
+        """The image's features; with ``use_motion`` also their motion since the camera's
+        previous image (which this call then replaces)."""
+        feats = self.extractor(image)
+        if not self.cfg.use_motion:
+            return feats
+        gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+        prev = self._previous.get(camera)
+        self._previous[camera] = (stamp, gray)
+        feats.motion = np.zeros(len(feats), np.float32)
+        if prev is None or prev[1].shape != gray.shape:
+            return feats
+        dt = MOTION_DT if stamp is None or prev[0] is None else stamp - prev[0]
+        if 0 < dt <= MOTION_MAX_GAP:
+            feats.motion = motion_feature(displacement_since(prev[1], gray, feats.xy), dt,
+                                          feats.size)
+        return feats
+
+    def reset_motion(self) -> None:
+        """Forget every camera's previous image (a new video or trial)."""
+        self._previous.clear()
 
     @torch.inference_mode()
     def select_features(self, feats: Features, camera: str = "", top_p: int = 1,
                         exhaustive: bool = False, sizes: PruneSizes | None = None
                         ) -> list[Selection]:
         """Selection on already extracted features: one :class:`Selection` per constraint."""
-        patches, bits, coords = feature_tensors(feats)
+        patches, bits, coords, motion = feature_tensors(feats)
         out = []
         for c, fn in zip(self.task.constraints, self._fns, strict=True):
-            h0, ns = fn.node_inputs(patches, bits, coords)
+            h0, ns = fn.node_inputs(patches, bits, coords, motion)
             if exhaustive:
                 cand = fn.exhaustive(h0, coords, ns, feats.xy, self.cfg.min_line_length)
             else:
@@ -135,17 +176,19 @@ class TaskModel:
                                  z[top].numpy(), c.error(px), len(b)))
         return out
 
-    def select_with_z(self, images: dict[str, np.ndarray], top_p: int = 1
-                      ) -> list[Selection]:
+    def select_with_z(self, images: dict[str, np.ndarray], top_p: int = 1,
+                      stamp: float | None = None) -> list[Selection]:
         """Selections (with the top instances' embeddings z) per camera, camera-major."""
         out = []
         for cam in sorted(images):
-            out += self.select_features(self.features(np.asarray(images[cam])), cam, top_p)
+            feats = self.features(np.asarray(images[cam]), cam, stamp)
+            out += self.select_features(feats, cam, top_p)
         return out
 
-    def select(self, images: dict[str, np.ndarray], top_p: int = 1) -> list[ConstraintBlock]:
+    def select(self, images: dict[str, np.ndarray], top_p: int = 1,
+               stamp: float | None = None) -> list[ConstraintBlock]:
         """One :class:`ConstraintBlock` per camera per constraint (see the module doc)."""
-        return [s.block() for s in self.select_with_z(images, top_p)]
+        return [s.block() for s in self.select_with_z(images, top_p, stamp)]
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

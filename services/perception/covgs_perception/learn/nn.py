@@ -27,32 +27,34 @@ from covgs_perception.learn.graphs import GraphStructure
 
 
 class NodeEncoder(nn.Module):
-    """Node inputs from the feature's patch, ORB descriptor and coordinates.
+    """Node inputs from the feature's patch, ORB descriptor, coordinates and motion.
 
     .. math::
-        h^0_i = \\mathrm{MLP}\\big([\\,\\mathrm{CNN}(P_i);\\; W_d\\, x^{orb}_i;\\; y_i\\,]\\big)
+        h^0_i = \\mathrm{MLP}\\big([\\,\\mathrm{CNN}(P_i);\\; W_d\\, x^{orb}_i;\\; y_i;\\; m_i\\,]\\big)
 
     with ``P_i`` the RGB patch (scaled to [-0.5, 0.5]), ``x^orb`` the 256 descriptor bits in
-    {-1, 1} and ``y_i`` the coordinates normalised to [-1, 1].
+    {-1, 1}, ``y_i`` the coordinates normalised to [-1, 1] and ``m_i`` how fast the feature
+    moves (:func:`covgs_perception.learn.features.motion_feature`, with ``use_motion``).
 
     Shapes:
-        patches (N, P, P, 3) uint8, bits (N, 256), coords (N, 2) -> (N, H)
+        patches (N, P, P, 3) uint8, bits (N, 256), coords (N, 2), motion (N,) -> (N, H)
     """
 
-    def __init__(self, hidden: int, use_desc: bool = True, use_coords: bool = True) -> None:
+    def __init__(self, hidden: int, use_desc: bool = True, use_coords: bool = True,
+                 use_motion: bool = False) -> None:
         super().__init__()
-        self.use_desc, self.use_coords = use_desc, use_coords
+        self.use_desc, self.use_coords, self.use_motion = use_desc, use_coords, use_motion
         self.cnn = nn.Sequential(
             nn.Conv2d(3, 16, 3, stride=2, padding=1), nn.ReLU(),
             nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
             nn.Conv2d(32, 32, 3, stride=1, padding=1), nn.ReLU(),
         )
         self.desc = nn.Linear(256, 32) if use_desc else None
-        width = 32 + 32 + (32 if use_desc else 0) + (2 if use_coords else 0)
+        width = 32 + 32 + (32 if use_desc else 0) + (2 if use_coords else 0) + int(use_motion)
         self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
 
-    def forward(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor
-                ) -> torch.Tensor:
+    def forward(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor,
+                motion: torch.Tensor | None = None) -> torch.Tensor:
         x = patches.permute(0, 3, 1, 2).float() / 255.0 - 0.5
         f = self.cnn(x)
         # mean keeps the patch's overall colour, max its strongest local structure
@@ -61,6 +63,8 @@ class NodeEncoder(nn.Module):
             parts.append(self.desc(bits))
         if self.use_coords:
             parts.append(coords)
+        if self.use_motion:
+            parts.append((torch.zeros(len(coords)) if motion is None else motion)[:, None])
         return self.mlp(torch.cat(parts, dim=-1))
 
 
@@ -233,25 +237,26 @@ class TaskFunction(nn.Module):
     """T_k = (E_k, U_k) for one constraint, with its node encoder and part scorers.
 
     Shapes (one image):
-        patches (N, P, P, 3) uint8, bits (N, 256), coords (N, 2) normalised, xy (N, 2) pixels
+        patches (N, P, P, 3) uint8, bits (N, 256), coords (N, 2) normalised, xy (N, 2) pixels,
+        motion (N,)
     """
 
     def __init__(self, kind: str, hidden: int = 32, z_dim: int = 16, steps: int = 2,
-                 use_desc: bool = True, use_coords: bool = True) -> None:
+                 use_desc: bool = True, use_coords: bool = True, use_motion: bool = False) -> None:
         super().__init__()
         self.kind = kind
         self.struct = graphs.structure(kind)
-        self.nodes = NodeEncoder(hidden, use_desc, use_coords)
+        self.nodes = NodeEncoder(hidden, use_desc, use_coords, use_motion)
         self.node_head = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 2))
         self.line_head = LineScorer(hidden) if any(len(g) == 2 for g in self.struct.groups) \
             else None
         self.encoder = GraphEncoder(self.struct, hidden, z_dim, steps)
         self.selector = Selector(z_dim, hidden)
 
-    def node_inputs(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def node_inputs(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor,
+                    motion: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """-> h0 (N, H), node scores (N, 2) (tool role, target role)."""
-        h0 = self.nodes(patches, bits, coords)
+        h0 = self.nodes(patches, bits, coords, motion)
         return h0, self.node_head(h0)
 
     def candidates(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,

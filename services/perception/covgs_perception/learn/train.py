@@ -34,7 +34,7 @@ import torch
 from covgs_shared.task import ConstraintSpec, TaskSpec, load_task
 
 from covgs_perception.learn import data, graphs, mining, objectives
-from covgs_perception.learn.features import desc_bits
+from covgs_perception.learn.features import desc_bits, motion_feature
 from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions, new_info
 from covgs_perception.learn.nn import Candidates, PruneSizes, TaskFunction, combine_parts
 
@@ -121,6 +121,10 @@ class TrainConfig:
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
     # an ORB keypoint quota per image tile (None: the strongest corners of the whole image)
+    use_motion: bool = True  # a node input: how fast the feature moves (demonstrations: the
+    # flow to t + track_delta; at run time: back to the camera's previous image)
+    orb_fine: bool = True  # and the best corner of each half-size tile (FeatureExtractor.fine):
+    # a nail-axis line then exists among the features of 100% of robot frames, 24-52% without
     checkpoint_every: int = 100
     threads: int = 1  # torch threads: 2 threads on 2 shared busy cores run 10x slower
     cache_dir: str | None = None
@@ -186,11 +190,12 @@ class TrainConfig:
             patch_size=self.patch_size, use_desc=self.use_desc, use_coords=self.use_coords,
             run_keypoints=self.run_keypoints, run_nodes=self.run_nodes, run_lines=self.run_lines,
             min_line_length=self.min_line_length,
-            grid=self.grid_for(self.run_keypoints))
+            grid=self.grid_for(self.run_keypoints), fine_grid=self.orb_fine,
+            use_motion=self.use_motion)
 
     def prep_config(self) -> data.PrepConfig:
         return data.PrepConfig(self.max_keypoints, self.patch_size, self.frame_stride,
-                               self.track_delta, self.grid_for(self.max_keypoints))
+                               self.track_delta, self.grid_for(self.max_keypoints), self.orb_fine)
 
     def grid_for(self, n: int) -> tuple[int, int] | None:
         """``orb_grid`` coarsened so that every tile keeps at least ``GRID_QUOTA`` of ``n``
@@ -255,10 +260,13 @@ def _frame_inputs(v: data.PreparedVideo, t: int, keep: np.ndarray | None = None
     xy = v.xy[t, idx]
     w, h = v.size
     coords = (xy / np.array([w, h], np.float32) * 2.0 - 1.0).astype(np.float32)
+    disp = np.linalg.norm(v.xy_next[t, idx] - xy, axis=1)
+    motion = motion_feature(np.where(v.ok_next[t, idx], disp, np.nan), v.dt_next, v.size)
     return {
         "patches": torch.from_numpy(np.ascontiguousarray(v.patches[t, idx])),
         "bits": torch.from_numpy(desc_bits(v.desc[t, idx])),
-        "coords": torch.from_numpy(coords), "xy": xy.astype(np.float64),
+        "coords": torch.from_numpy(coords), "motion": torch.from_numpy(motion),
+        "xy": xy.astype(np.float64),
         "xy_next": v.xy_next[t, idx].astype(np.float64), "ok_next": v.ok_next[t, idx],
         "xy_final": v.xy_final[t, idx].astype(np.float64), "ok_final": v.ok_final[t, idx],
         "size": v.size,
@@ -454,7 +462,7 @@ def _run_frame(fn: TaskFunction, spec: ConstraintSpec, fr: dict[str, Any], sizes
                goal_margin: float = 1.0, mine: int = 0,
                labels: mining.FrameLabels | None = None, pos_per_role: int = 8
                ) -> dict[str, Any] | None:
-    h0, ns = fn.node_inputs(fr["patches"], fr["bits"], fr["coords"])
+    h0, ns = fn.node_inputs(fr["patches"], fr["bits"], fr["coords"], fr["motion"])
     cand = fn.candidates(h0, fr["coords"], ns, fr["xy"], sizes, rng)
     if labels is not None:
         return _agreement_frame(fn, fr, h0, ns, cand, labels, rng, pos_per_role)

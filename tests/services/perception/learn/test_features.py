@@ -2,7 +2,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from covgs_perception.learn.features import FeatureExtractor, desc_bits, extract_patches
+from covgs_perception.learn.features import (
+    FeatureExtractor,
+    desc_bits,
+    displacement_since,
+    extract_patches,
+    motion_feature,
+)
 from synth import SynthDataset
 
 
@@ -35,3 +41,42 @@ def test_grid_quota_spreads_keypoints_over_tiles() -> None:
     assert 0 < len(f) <= 48
     tiles = {(int(u * 4 // 320), int(v * 3 // 240)) for u, v in f.xy}
     assert len(tiles) >= 8
+
+
+def test_fine_tiles_add_a_corner_where_a_coarse_tile_spent_its_quota_elsewhere() -> None:
+    """One coarse tile, quota 8: a textured patch takes it all; the half-size tile holding a
+    plain square gets the square's corner only with ``fine``."""
+    rng = np.random.default_rng(0)
+    img = np.full((96, 128, 3), 120, np.uint8)
+    img[8:24, 8:24] = rng.integers(0, 255, (16, 16, 1), np.uint8)  # strong texture, top left
+    img[70:90, 100:120] = 160  # one plain square, bottom right
+    coarse = FeatureExtractor(max_keypoints=8, grid=(1, 1))(img)
+    fine_ex = FeatureExtractor(max_keypoints=8, grid=(1, 1), fine=True)
+    fine = fine_ex(img)
+    assert len(coarse) == 8 and (coarse.xy < 48).all()
+    assert 8 < len(fine) <= fine_ex.capacity == 12
+    assert np.any((fine.xy[:, 0] > 90) & (fine.xy[:, 1] > 60)), "the square's corner"
+
+
+def test_motion_feature_agrees_across_frame_rates_and_resolutions() -> None:
+    d = np.array([0.0, 4.0, np.nan])
+    m = motion_feature(d, 0.1, (640, 480))
+    np.testing.assert_allclose(m, [0.0, np.log1p(4.0), 0.0], rtol=1e-6)
+    # the same speed seen at 20 fps (half the displacement per frame), and at half the size
+    np.testing.assert_allclose(motion_feature(d / 2, 0.05, (640, 480)), m, rtol=1e-6)
+    np.testing.assert_allclose(motion_feature(d / 2, 0.1, (320, 240)), m, rtol=1e-6)
+    with pytest.raises(ValueError):
+        motion_feature(d, 0.0, (640, 480))
+
+
+def test_displacement_since_the_previous_image() -> None:
+    img = next(iter(SynthDataset("A", 1).frames(0))).images["cam0"]
+    gray = np.ascontiguousarray(img.mean(axis=2).astype(np.uint8))
+    xy = FeatureExtractor(max_keypoints=40)(img).xy
+    still = displacement_since(gray, gray, xy)
+    assert np.nanmax(still) < 0.05 and np.isfinite(still).mean() > 0.9
+    moved = np.roll(gray, 3, axis=1)  # the scene moved 3 px right since the previous image
+    inner = (xy[:, 0] > 10) & (xy[:, 0] < gray.shape[1] - 10)
+    d = displacement_since(gray, moved, xy[inner] + np.array([3.0, 0.0], np.float32))
+    assert np.isfinite(d).mean() > 0.8
+    np.testing.assert_allclose(np.nanmedian(d), 3.0, atol=0.2)

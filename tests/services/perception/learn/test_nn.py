@@ -84,3 +84,17 @@ def test_pruning_keeps_the_best_instance_it_can_see() -> None:
         assert len(pr.inst) <= 36
         top_tool = set(np.argsort(-ns[:, 0].numpy())[:6].tolist())
         assert set(pr.inst[:, 0].tolist()) <= top_tool
+
+
+def test_motion_is_a_node_input_only_when_asked_for() -> None:
+    torch.manual_seed(0)
+    patches, bits, coords, _ = _inputs(6)
+    still, fast = torch.zeros(6), torch.full((6,), 2.0)
+    with_motion = TaskFunction("point_to_point", use_motion=True)
+    h_still, _ = with_motion.node_inputs(patches, bits, coords, still)
+    h_fast, _ = with_motion.node_inputs(patches, bits, coords, fast)
+    assert not torch.allclose(h_still, h_fast)
+    torch.testing.assert_close(with_motion.node_inputs(patches, bits, coords)[0], h_still)
+    without = TaskFunction("point_to_point")
+    torch.testing.assert_close(without.node_inputs(patches, bits, coords, still)[0],
+                               without.node_inputs(patches, bits, coords, fast)[0])
