@@ -57,7 +57,8 @@ DEMO_SIZE = (640, 480)  # the human demonstrations and evaluation videos (the re
 
 PRESETS = {
     "quick": Preset(demos_per_hammer=4, demo_frames=(60, 90), eval_videos=2, eval_frames=(60, 80),
-                    trials=2, bc_demos=3, bc_epochs=4, trial_size=(320, 240), max_sim_time=20.0,
+                    trials=2, bc_demos=3, bc_epochs=4, trial_size=(320, 240), max_sim_time=15.0,
+                    # 15 s of simulated time: the oracle converges in about 8 (3 of them exploring)
                     # a random 320 of a frame's features per step: 1.7x faster, more seed variance
                     hyperparameters={"steps": 300, "frame_stride": 4, "train_keypoints": 320}),
     "full": Preset(demos_per_hammer=10, demo_frames=(60, 180), eval_videos=5, eval_frames=(60, 180),
