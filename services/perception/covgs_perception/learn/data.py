@@ -29,7 +29,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-from covgs_perception.learn.features import FeatureExtractor
+from covgs_perception.learn.features import FeatureExtractor, track_checked
 
 PREP_VERSION = 4
 
@@ -195,23 +195,15 @@ def _track_exact(images: list[np.ndarray], keep: list[int], out: dict[str, np.nd
     delta_at: dict[int, list[int]] = {}
     for ti, f in enumerate(keep):
         delta_at.setdefault(min(f + cfg.track_delta, n_all - 1), []).append(ti)
-    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
     for s in range(n_all - 1):
         live_t = np.array([ti for ti, f in enumerate(keep) if f <= s], np.int64)
         if len(live_t):
             sel = ok[live_t]
-            pts = pos[live_t][sel].reshape(-1, 1, 2).astype(np.float32)
+            pts = pos[live_t][sel].astype(np.float32)
             if len(pts):
-                fwd, st1, _ = cv2.calcOpticalFlowPyrLK(gray[s], gray[s + 1], pts, None,
-                                                       winSize=(21, 21), maxLevel=3,
-                                                       criteria=crit)
-                bwd, st2, _ = cv2.calcOpticalFlowPyrLK(gray[s + 1], gray[s], fwd, None,
-                                                       winSize=(21, 21), maxLevel=3,
-                                                       criteria=crit)
-                good = (st1[:, 0] == 1) & (st2[:, 0] == 1) & (
-                    np.linalg.norm((bwd - pts)[:, 0], axis=-1) < 1.0)
+                fwd, good = track_checked(gray[s], gray[s + 1], pts)
                 block = pos[live_t]
-                block[sel] = fwd[:, 0]
+                block[sel] = fwd
                 okb = ok[live_t]
                 okb[sel] = good
                 pos[live_t], ok[live_t] = block, okb
@@ -230,8 +222,6 @@ class _TrackPool:
     """Point tracks over a video (pyramidal LK, forward-backward checked), shared by the
     keypoints of every kept frame. A merged track follows its ``parent`` at a fixed offset."""
 
-    _crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
-
     def __init__(self) -> None:
         self.pos = np.zeros((0, 2), np.float32)
         self.alive = np.zeros(0, bool)
@@ -245,13 +235,8 @@ class _TrackPool:
         live = self._roots()
         if not len(live):
             return
-        pts = self.pos[live].reshape(-1, 1, 2)
-        kw: dict[str, Any] = {"winSize": (21, 21), "maxLevel": 3, "criteria": self._crit}
-        fwd, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, pts, None, **kw)
-        bwd, st2, _ = cv2.calcOpticalFlowPyrLK(g1, g0, fwd, None, **kw)
-        good = (st1[:, 0] == 1) & (st2[:, 0] == 1) & (
-            np.linalg.norm((bwd - pts)[:, 0], axis=-1) < 1.0)
-        self.pos[live] = fwd[:, 0]
+        fwd, good = track_checked(g0, g1, self.pos[live])
+        self.pos[live] = fwd
         self.alive[live] = good
         # tracks that meet follow the same pixels from then on: merge them
         live = live[good]

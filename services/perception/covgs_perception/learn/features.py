@@ -182,18 +182,29 @@ _LK: dict[str, Any] = {"winSize": (21, 21), "maxLevel": 3,
                        "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}
 
 
+def track_checked(g0: np.ndarray, g1: np.ndarray, pts: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Pyramidal Lucas-Kanade from ``g0`` to ``g1`` with a forward-backward check: a point is
+    kept when the track back from ``g1`` lands within 1 px of where it started. (The
+    demonstrations' tracks and the run-time motion input both use it, so they agree.)
+
+    Shapes: g0, g1 (H, W) uint8; pts (N, 2) pixels -> positions in g1 (N, 2) float32, ok (N,).
+    """
+    p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
+    if len(p0) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    fwd, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **_LK)
+    bwd, st2, _ = cv2.calcOpticalFlowPyrLK(g1, g0, fwd, None, **_LK)
+    ok = (st1[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm((bwd - p0)[:, 0], axis=-1) < 1.0)
+    return fwd[:, 0], ok
+
+
 def displacement_since(prev_gray: np.ndarray, gray: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """How far each keypoint of ``gray`` moved since ``prev_gray``: pyramidal Lucas-Kanade
-    from the current image back to the previous one and forth again (the tracks of the
-    demonstrations are made the same way), NaN where the round trip misses by 1 px or more.
+    """How far each keypoint of ``gray`` moved since ``prev_gray``: :func:`track_checked`
+    from the current image back to the previous one, NaN where the track is lost.
 
     Shapes: prev_gray, gray (H, W) uint8; xy (N, 2) pixels -> (N,) pixels.
     """
-    if len(xy) == 0:
-        return np.zeros(0, np.float32)
-    p0 = np.ascontiguousarray(xy, np.float32).reshape(-1, 1, 2)
-    back, st1, _ = cv2.calcOpticalFlowPyrLK(gray, prev_gray, p0, None, **_LK)
-    forth, st2, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, back, None, **_LK)
-    ok = (st1[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm((forth - p0)[:, 0], axis=1) < 1.0)
-    d = np.linalg.norm((back - p0)[:, 0], axis=1)
+    back, ok = track_checked(gray, prev_gray, xy)
+    d = np.linalg.norm(back - np.asarray(xy, np.float32).reshape(-1, 2), axis=1)
     return np.where(ok, d, np.nan).astype(np.float32)
