@@ -56,6 +56,14 @@ class _Command:
     velocities: np.ndarray  # (7,), joint order of the scene, not yet clamped
     valid_until: float  # wall clock (realtime)
     ttl: float
+    valid_from: float = 0.0  # wall clock: the command's stamp (or its arrival)
+
+
+def active_seconds(now: float, dt: float, valid_from: float, valid_until: float) -> float:
+    """Seconds of the step ``[now - dt, now]`` inside a command's validity
+    ``[valid_from, valid_until]`` (wall clock). A step that began before the command's stamp (a
+    loop that stalled under load) must not apply the command retroactively."""
+    return max(0.0, min(now, valid_until) - max(now - dt, valid_from))
 
 
 def add_args(ap: argparse.ArgumentParser) -> None:
@@ -141,7 +149,7 @@ class SimService:
             if self._estop:
                 c.inc("cmd_ignored_estop")
                 return
-            self._cmd = _Command(v, start + ttl, ttl)
+            self._cmd = _Command(v, start + ttl, ttl, start)
         c.inc("cmd_accepted")
         self._wake.set()
 
@@ -245,7 +253,7 @@ class SimService:
             cmd, estop = self._cmd, self._estop
         if estop or cmd is None:
             return np.zeros(len(self.names)), 0.0
-        active = min(dt, max(0.0, cmd.valid_until - (now_wall - dt)))
+        active = active_seconds(now_wall, dt, cmd.valid_from, cmd.valid_until)
         if active <= 0:
             self.node.counters.inc("cmd_expired_steps")
         return cmd.velocities, active

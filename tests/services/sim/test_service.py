@@ -23,6 +23,7 @@ from covgs_shared.messages import (
     Truth,
 )
 from covgs_shared.wire import decode_as
+from covgs_sim.service import active_seconds
 
 from ...conftest import RouterHandle, covgs_cmd, wait_until
 
@@ -237,3 +238,12 @@ def test_realtime_rates_and_ttl(router: RouterHandle) -> None:
     finally:
         bus.close()
         _stop(proc)
+
+
+def test_a_command_applies_only_within_its_validity() -> None:
+    # a 0.3 s command stamped at 10.0, seen by steps ending at 10.1, 10.25 (long), 10.4
+    assert active_seconds(10.1, 0.01, 10.0, 10.3) == pytest.approx(0.01)
+    assert active_seconds(10.1, 0.117, 10.0, 10.3) == pytest.approx(0.1)  # began before the stamp
+    assert active_seconds(10.35, 0.1, 10.0, 10.3) == pytest.approx(0.05)  # ends after expiry
+    assert active_seconds(10.5, 0.1, 10.0, 10.3) == 0.0
+    assert active_seconds(10.35, 0.5, 10.0, 10.3) == pytest.approx(0.3)  # spans it all
