@@ -67,14 +67,13 @@ class FeatureExtractor:
         self.max_keypoints = max_keypoints
         self.patch_size = patch_size
         self.grid = grid
-        self.fine = bool(fine) and grid is not None
-        # at most this many features per image (the fine tiles' extras are capped at half of
-        # max_keypoints, the weakest dropped; about a quarter are used on the sim's views)
-        self.capacity = max_keypoints + (max_keypoints // 2 if self.fine else 0)
         # fine: also the strongest corner of every tile of the grid halved, when not already
-        # taken (up to 4 x columns x rows more than max_keypoints). A tile's quota goes to its
-        # strongest corners, which crowd around one structure (a nail's head and the wood
-        # beside it); a half-size tile holds the nail's shaft alone and gives it a corner.
+        # taken. A tile's quota goes to its strongest corners, which crowd around one structure
+        # (a nail's head and the wood beside it); a half-size tile holds the nail's shaft alone
+        # and gives it a corner. The extras are capped at half of max_keypoints (the weakest
+        # dropped; the sim's views use about a quarter), so ``capacity`` bounds every image.
+        self.fine = bool(fine) and grid is not None
+        self.capacity = max_keypoints + (max_keypoints // 2 if self.fine else 0)
         if grid is not None:
             # a quota per image tile: a strongly textured background (sand, clutter) otherwise
             # takes every keypoint of the budget and small objects such as a nail head get none
