@@ -124,7 +124,7 @@ class TrainConfig:
     use_motion: bool = True  # a node input: how fast the feature moves (demonstrations: the
     # flow to t + track_delta; at run time: back to the camera's previous image)
     orb_fine: bool = True  # and the best corner of each half-size tile (FeatureExtractor.fine):
-    # a nail-axis line then exists among the features of 100% of robot frames, 24-52% without
+    # a nail-axis line then exists among the features of 96-100% of robot frames, 24-52% without
     checkpoint_every: int = 100
     threads: int = 1  # torch threads: 2 threads on 2 shared busy cores run 10x slower
     cache_dir: str | None = None
