@@ -318,6 +318,9 @@ def selection_main(argv: list[str] | None = None, prog: str = "covgs eval select
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--stick", type=float, default=None,
+                    help="logits for following the previous frame's choice (default: the "
+                    "model's; 0 selects every frame afresh)")
     a = ap.parse_args(argv)
     import torch
 
@@ -327,6 +330,11 @@ def selection_main(argv: list[str] | None = None, prog: str = "covgs eval select
     except (OSError, ValueError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
+    if a.stick is not None:
+        if a.stick < 0:
+            print(f"{prog}: --stick must be >= 0", file=sys.stderr)
+            return 2
+        model.cfg.stick = a.stick
     try:
         ev = evaluate_selection(model, list(a.videos), a.seed, a.max_frames,
                                 log=lambda s: print(s, file=sys.stderr))

@@ -32,13 +32,15 @@ class Features:
     patches: np.ndarray
     size: tuple[int, int]
     motion: np.ndarray | None = None
+    xy_before: np.ndarray | None = None  # (N, 2) in the camera's previous image, NaN if lost
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
 
     def subset(self, idx: np.ndarray) -> Features:
         m = None if self.motion is None else self.motion[idx]
-        return Features(self.xy[idx], self.desc[idx], self.patches[idx], self.size, m)
+        b = None if self.xy_before is None else self.xy_before[idx]
+        return Features(self.xy[idx], self.desc[idx], self.patches[idx], self.size, m, b)
 
     def motion_or_zero(self) -> np.ndarray:
         return np.zeros(len(self), np.float32) if self.motion is None else self.motion
@@ -198,12 +200,12 @@ def track_checked(g0: np.ndarray, g1: np.ndarray, pts: np.ndarray
     return fwd[:, 0], ok
 
 
-def displacement_since(prev_gray: np.ndarray, gray: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """How far each keypoint of ``gray`` moved since ``prev_gray``: :func:`track_checked`
-    from the current image back to the previous one, NaN where the track is lost.
+def positions_before(prev_gray: np.ndarray, gray: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Where each keypoint of ``gray`` was in ``prev_gray``: :func:`track_checked` from the
+    current image back to the previous one, NaN where the track is lost.
 
-    Shapes: prev_gray, gray (H, W) uint8; xy (N, 2) pixels -> (N,) pixels.
+    Shapes: prev_gray, gray (H, W) uint8; xy (N, 2) pixels -> (N, 2) pixels.
     """
     back, ok = track_checked(gray, prev_gray, xy)
-    d = np.linalg.norm(back - np.asarray(xy, np.float32).reshape(-1, 2), axis=1)
-    return np.where(ok, d, np.nan).astype(np.float32)
+    return np.where(ok[:, None], back, np.nan).astype(np.float32)
+

@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 
 from covgs_perception.learn.data import PreparedVideo
+from covgs_perception.learn.features import MOTION_DT
 
 
 @dataclass
@@ -65,6 +66,8 @@ class MiningConfig:
     rigid_px: float = 60.0  # movers ending this near g carry the tool's motion
     rigid_match_px: float = 6.0  # features this near g mapped back into frame t are the tool's
     angle_bins: int = 90  # over 180 degrees
+    tool_min_speed: float = 0.0  # tool labels only on features moving at least this fast
+    # (px per MOTION_DT in a 640 x 480 view, as the motion input sees it; 0: every speed)
 
     def __post_init__(self) -> None:
         for name in ("move_px", "static_px", "goal_px", "tool_px", "axis_px", "axis_len_px",
@@ -73,6 +76,8 @@ class MiningConfig:
                 raise ValueError(f"MiningConfig.{name} must be positive")
         if not 0.0 <= self.axis_from < self.axis_until <= 1.0:
             raise ValueError("MiningConfig needs 0 <= axis_from < axis_until <= 1")
+        if self.tool_min_speed < 0:
+            raise ValueError("MiningConfig.tool_min_speed must be >= 0")
         if self.top_pairs < 1 or self.cell_px < 1 or self.angle_bins < 8:
             raise ValueError("MiningConfig.top_pairs, cell_px >= 1 and angle_bins >= 8")
 
@@ -274,6 +279,15 @@ def _tool_by_rigid_motion(v: PreparedVideo, t: int, movers: np.ndarray, g: np.nd
     return np.where((d <= cfg.rigid_match_px) & (moved | ~v.ok_final[t, :n]))[0].astype(np.int64)
 
 
+def _speed(v: PreparedVideo, t: int) -> np.ndarray:
+    """The features' speed in frame ``t`` in the motion input's units (px per MOTION_DT in a
+    640 x 480 view), 0 where the track to the next frame is lost. -> (count,)."""
+    n = int(v.count[t])
+    d = np.linalg.norm(v.xy_next[t, :n] - v.xy[t, :n], axis=1)
+    d = np.where(v.ok_next[t, :n], d, 0.0)
+    return d * (MOTION_DT / v.dt_next) / scale_for(v.size)
+
+
 def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
                  cfg: MiningConfig | None = None) -> FrameLabels:
     """The features of frame ``t`` that the demonstration says are the task's (module doc):
@@ -298,6 +312,9 @@ def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
     s2, off2 = _along(xy[static], g, u) if len(static) else (np.zeros(0), np.zeros(0))
     on_target = static[(off2 <= cfg.target_axis_px) & (s2 <= cfg.goal_px)
                        & (s2 >= -cfg.target_len_px)]
+    if cfg.tool_min_speed > 0:
+        fast = _speed(v, t) >= cfg.tool_min_speed
+        tool, on_tool = tool[fast[tool]], on_tool[fast[on_tool]]
     tl = _pairs(on_tool, xf, min_line_length)
     if len(tl):  # the line itself ends parallel to the axis, not just its two points near it
         d = xf[tl[:, 1]] - xf[tl[:, 0]]

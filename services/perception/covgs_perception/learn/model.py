@@ -16,6 +16,13 @@ A model with ``use_motion`` keeps each camera's previous image: give the images'
 rate; without one, calls are taken as :data:`~covgs_perception.learn.features.MOTION_DT`
 apart. A stamp that goes back, or one more than ``MOTION_MAX_GAP`` after the previous image,
 starts the camera afresh (every feature still), as does :meth:`TaskModel.reset_motion`.
+
+The previous frame's choice is followed as well (``ModelConfig.stick``): the features are
+tracked back into the camera's previous image, the ones that were the last choice's nodes
+(within ``stick_radius``) form that instance again, it joins the candidates, and every
+candidate gets ``stick`` logits per role whose part it shares with it. A new instance then
+wins only when it scores that much better: the selection stops flipping between near-ties
+(ConAcc), while a choice that cannot be followed (lost, occluded) is made afresh.
 """
 
 from __future__ import annotations
@@ -38,8 +45,8 @@ from covgs_perception.learn.features import (
     FeatureExtractor,
     Features,
     desc_bits,
-    displacement_since,
     motion_feature,
+    positions_before,
 )
 from covgs_perception.learn.nn import PruneSizes, TaskFunction
 
@@ -64,6 +71,10 @@ class ModelConfig:
     grid: tuple[int, int] | None = None  # ORB quota per tile (columns, rows); None: global
     fine_grid: bool = False  # and one corner per tile of the grid halved (FeatureExtractor)
     use_motion: bool = False  # a node input: how fast the feature moves (needs image history)
+    # run time: the previous frame's choice, followed into this frame, gets this many logits
+    # per role (tool part, target part) on top of its score; 0 selects every frame afresh
+    stick: float = 2.0
+    stick_radius: float = 6.0  # px in a 640 x 480 view: "the same feature as before"
 
 
 @dataclass
@@ -124,29 +135,63 @@ class TaskModel:
         self.sizes = PruneSizes(nodes=cfg.run_nodes, lines=cfg.run_lines,
                                 min_line_length=cfg.min_line_length)
         self._previous: dict[str, tuple[float | None, np.ndarray]] = {}
+        self._picks: dict[str, list[np.ndarray | None]] = {}  # camera -> last choice per constraint
+
+    @property
+    def keeps_history(self) -> bool:
+        return self.cfg.use_motion or self.cfg.stick > 0
 
     def features(self, image: np.ndarray, camera: str = "", stamp: float | None = None
                  ) -> Features:
-        """The image's features; with ``use_motion`` also their motion since the camera's
-        previous image (which this call then replaces)."""
+        """The image's features; with image history (``use_motion`` or ``stick``) also where
+        they were in the camera's previous image (which this call then replaces) and, with
+        ``use_motion``, how fast they move."""
         feats = self.extractor(image)
-        if not self.cfg.use_motion:
+        if not self.keeps_history:
             return feats
         gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
         prev = self._previous.get(camera)
         self._previous[camera] = (stamp, gray)
-        feats.motion = np.zeros(len(feats), np.float32)
-        if prev is None or prev[1].shape != gray.shape:
+        if self.cfg.use_motion:
+            feats.motion = np.zeros(len(feats), np.float32)
+        dt = (MOTION_DT if prev is None or stamp is None or prev[0] is None
+              else stamp - prev[0])
+        if prev is None or prev[1].shape != gray.shape or not 0 < dt <= MOTION_MAX_GAP:
+            self._picks.pop(camera, None)  # the previous choice says nothing about this image
             return feats
-        dt = MOTION_DT if stamp is None or prev[0] is None else stamp - prev[0]
-        if 0 < dt <= MOTION_MAX_GAP:
-            feats.motion = motion_feature(displacement_since(prev[1], gray, feats.xy), dt,
-                                          feats.size)
+        feats.xy_before = positions_before(prev[1], gray, feats.xy)
+        if self.cfg.use_motion:
+            disp = np.linalg.norm(feats.xy_before - feats.xy, axis=1)
+            feats.motion = motion_feature(disp, dt, feats.size)
         return feats
 
     def reset_motion(self) -> None:
-        """Forget every camera's previous image (a new video or trial)."""
+        """Forget every camera's previous image and choices (a new video or trial)."""
         self._previous.clear()
+        self._picks.clear()
+
+    def _followed(self, feats: Features, camera: str, index: int, kind: str
+                  ) -> np.ndarray | None:
+        """The previous choice of constraint ``index`` on ``camera`` in this image: for each of
+        its nodes the feature whose position before lies nearest to it, within
+        ``stick_radius``; None when a node has none (the choice is lost), or when there is
+        no previous choice. -> (k,) feature indices, a line's endpoints in index order."""
+        picks = self._picks.get(camera)
+        pick = None if picks is None else picks[index]
+        if self.cfg.stick <= 0 or pick is None or feats.xy_before is None or not len(feats):
+            return None
+        before = np.where(np.isfinite(feats.xy_before), feats.xy_before, np.inf)
+        d = np.linalg.norm(before[None, :, :] - pick[:, None, :], axis=-1)  # (k, N)
+        nearest = d.argmin(axis=1)
+        radius = self.cfg.stick_radius * float(np.hypot(*feats.size)) / 800.0
+        if (d[np.arange(len(nearest)), nearest] > radius).any() \
+                or len(set(nearest.tolist())) < len(nearest):
+            return None
+        inst = nearest.astype(np.int64)
+        for g in graphs.structure(kind).groups:
+            if len(g) == 2:
+                inst[list(g)] = np.sort(inst[list(g)])
+        return inst
 
     @torch.inference_mode()
     def select_features(self, feats: Features, camera: str = "", top_p: int = 1,
@@ -154,26 +199,37 @@ class TaskModel:
                         ) -> list[Selection]:
         """Selection on already extracted features: one :class:`Selection` per constraint."""
         patches, bits, coords, motion = feature_tensors(feats)
-        out = []
-        for c, fn in zip(self.task.constraints, self._fns, strict=True):
+        out: list[Selection] = []
+        picks: list[np.ndarray | None] = []
+        for ci, (c, fn) in enumerate(zip(self.task.constraints, self._fns, strict=True)):
             h0, ns = fn.node_inputs(patches, bits, coords, motion)
             if exhaustive:
                 cand = fn.exhaustive(h0, coords, ns, feats.xy, self.cfg.min_line_length)
             else:
                 cand = fn.candidates(h0, coords, ns, feats.xy, sizes or self.sizes)
+            follow = self._followed(feats, camera, ci, c.kind)
+            if follow is not None:
+                cand = fn.with_instances(h0, coords, ns, cand, follow[None])
             b, z = fn.score(h0, coords, cand)
             if len(b) == 0:
                 k, d = fn.struct.n_nodes, self.cfg.z_dim
                 out.append(Selection(c, camera, np.zeros((0, k), np.int64),
                                      np.zeros((0, k, 2)), np.zeros(0), np.zeros((0, d)),
                                      np.zeros((0, c.dim)), 0))
+                picks.append(None)
                 continue
+            if follow is not None:
+                b = b + self.cfg.stick * torch.from_numpy(
+                    _shared_parts(cand.inst, follow, fn.struct.groups).astype(np.float32))
             p = torch.softmax(b, dim=0)
             top = torch.topk(p, min(top_p, len(p))).indices.numpy()
             inst = cand.inst[top]
             px = graphs.orient_lines(feats.xy[inst], c.kind)
             out.append(Selection(c, camera, inst, px, p[top].numpy().astype(np.float64),
                                  z[top].numpy(), c.error(px), len(b)))
+            picks.append(feats.xy[inst[0]].astype(np.float32))
+        if self.keeps_history:
+            self._picks[camera] = picks
         return out
 
     def select_with_z(self, images: dict[str, np.ndarray], top_p: int = 1,
@@ -201,6 +257,14 @@ class TaskModel:
         torch.save(blob, tmp)
         tmp.replace(path)
         return path
+
+
+def _shared_parts(inst: np.ndarray, follow: np.ndarray, groups: tuple[tuple[int, ...], ...]
+                  ) -> np.ndarray:
+    """How many roles' parts (tool, target) each instance (K, k) shares with ``follow`` (k,).
+    -> (K,) int."""
+    return sum(((inst[:, list(g)] == follow[list(g)]).all(axis=1) for g in groups),
+               np.zeros(len(inst), np.int64))
 
 
 def new_info(extra: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -300,6 +300,11 @@ class TaskFunction(nn.Module):
         """Every instance of the frame (N^2, N^3 or N^4 of them), scored part by part without
         any pruning: the reference the pruned path is tested against (small N only)."""
         inst = graphs.exhaustive_instances(self.kind, h0.shape[0], xy, min_line_length)
+        return Candidates(inst, self.part_scores(h0, coords, node_scores, inst))
+
+    def part_scores(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
+                    inst: np.ndarray) -> torch.Tensor:
+        """The sum of the part scores of given instances (K, k) -> (K,)."""
         part = node_scores.new_zeros(len(inst))
         for r, g in enumerate(self.struct.groups):
             if len(g) == 1:
@@ -308,7 +313,21 @@ class TaskFunction(nn.Module):
                 assert self.line_head is not None
                 lines = np.sort(inst[:, list(g)], axis=1)
                 part = part + self.line_head(h0, coords, node_scores, torch.as_tensor(lines))[:, r]
-        return Candidates(inst, part)
+        return part
+
+    def with_instances(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
+                       cand: Candidates, extra: np.ndarray) -> Candidates:
+        """The candidates plus those of ``extra`` (K, k) they do not hold yet, part-scored.
+        (A line's endpoints in index order, as the pruning lists them.)"""
+        if not len(extra):
+            return cand
+        allinst = np.concatenate([cand.inst, extra])
+        _, first = np.unique(allinst, axis=0, return_index=True)
+        new = np.sort(first[first >= len(cand.inst)]) - len(cand.inst)
+        if not len(new):
+            return cand
+        return Candidates(np.concatenate([cand.inst, extra[new]]), torch.cat(
+            [cand.part, self.part_scores(h0, coords, node_scores, extra[new])]))
 
     def score(self, h0: torch.Tensor, coords: torch.Tensor, cand: Candidates
               ) -> tuple[torch.Tensor, torch.Tensor]:

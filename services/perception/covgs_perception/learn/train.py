@@ -117,6 +117,8 @@ class TrainConfig:
     train_keypoints: int = 0  # agreement: features of a frame per order step (0: all; a
     # subset of 320 runs 1.7x faster, but its runs vary more with the seed)
     prep_workers: int = 2  # processes that prepare dataset folders (1: in this process)
+    label_min_speed: float = 0.0  # agreement: tool labels only where the tool moves this
+    # fast (px per 0.1 s in 640 x 480, MiningConfig.tool_min_speed); 0: at any speed
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
@@ -166,6 +168,7 @@ class TrainConfig:
         need(self.lambda_node >= 0, "lambda_node", "must be >= 0")
         need(isinstance(self.prep_workers, int) and self.prep_workers >= 1, "prep_workers",
              "must be an integer >= 1")
+        need(self.label_min_speed >= 0, "label_min_speed", "must be >= 0")
         need(self.mining_scale is None or self.mining_scale > 0, "mining_scale",
              "must be None or positive")
         need(isinstance(self.pos_per_role, int) and self.pos_per_role >= 1, "pos_per_role",
@@ -297,20 +300,6 @@ def _subsample(v: data.PreparedVideo, t: int, labels: mining.FrameLabels | None,
                                     np.sort(where[labels.target_lines], axis=1))
 
 
-def _part_scores(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
-                 inst: np.ndarray) -> torch.Tensor:
-    """The part scores of given instances (as :meth:`TaskFunction.exhaustive`). -> (K,)."""
-    part = ns.new_zeros(len(inst))
-    for r, g in enumerate(fn.struct.groups):
-        if len(g) == 1:
-            part = part + ns[torch.as_tensor(inst[:, g[0]]), r]
-        else:
-            assert fn.line_head is not None
-            lines = np.sort(inst[:, list(g)], axis=1)
-            part = part + fn.line_head(h0, coords, ns, torch.as_tensor(lines))[:, r]
-    return part
-
-
 def mine_instances(spec: ConstraintSpec, struct: Any, fr: dict[str, Any], k: int,
                    rng: np.random.Generator, w: objectives.OrderWeights, goal_margin: float,
                    min_line_length: float, n_tool: int = 96, n_sample: int = 4000
@@ -416,21 +405,7 @@ def _with_positives(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns
         extra, _ = combine_parts(role_parts[0], role_parts[1])
     else:
         extra, _ = graphs.line_pairs(role_parts[0], role_parts[1])
-    return _add_instances(fn, h0, coords, ns, cand, extra)
-
-
-def _add_instances(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
-                   cand: Candidates, extra: np.ndarray) -> Candidates:
-    """The candidates plus those of ``extra`` (K, k) they do not hold yet, part-scored."""
-    if not len(extra):
-        return cand
-    allinst = np.concatenate([cand.inst, extra])
-    _, first = np.unique(allinst, axis=0, return_index=True)
-    new = np.sort(first[first >= len(cand.inst)]) - len(cand.inst)
-    if not len(new):
-        return cand
-    return Candidates(np.concatenate([cand.inst, extra[new]]), torch.cat(
-        [cand.part, _part_scores(fn, h0, coords, ns, extra[new])]))
+    return fn.with_instances(h0, coords, ns, cand, extra)
 
 
 def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
@@ -469,7 +444,7 @@ def _run_frame(fn: TaskFunction, spec: ConstraintSpec, fr: dict[str, Any], sizes
     if with_signals and mine > 0:
         extra = mine_instances(spec, fn.struct, fr, mine, rng, w, goal_margin,
                                sizes.min_line_length)
-        cand = _add_instances(fn, h0, fr["coords"], ns, cand, extra)
+        cand = fn.with_instances(h0, fr["coords"], ns, cand, extra)
     if len(cand.inst) < 2:
         return None
     b, z = fn.score(h0, fr["coords"], cand)
@@ -553,7 +528,7 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     if config.targets == "agreement":
         f = (config.mining_scale if config.mining_scale is not None
              else mining.scale_for(videos[0].size))
-        mcfg_px = mcfg_px.scaled(f)
+        mcfg_px = dataclasses.replace(mcfg_px.scaled(f), tool_min_speed=config.label_min_speed)
         goals = mining.find_goals(videos, mcfg_px)
         for cam, g in goals.items():
             _log(cb, f"demonstrations agree on camera {cam}: goal point "

@@ -5,9 +5,9 @@ import pytest
 from covgs_perception.learn.features import (
     FeatureExtractor,
     desc_bits,
-    displacement_since,
     extract_patches,
     motion_feature,
+    positions_before,
 )
 from synth import SynthDataset
 
@@ -69,14 +69,17 @@ def test_motion_feature_agrees_across_frame_rates_and_resolutions() -> None:
         motion_feature(d, 0.0, (640, 480))
 
 
-def test_displacement_since_the_previous_image() -> None:
+def test_positions_before_follow_the_scene_into_the_previous_image() -> None:
     img = next(iter(SynthDataset("A", 1).frames(0))).images["cam0"]
     gray = np.ascontiguousarray(img.mean(axis=2).astype(np.uint8))
     xy = FeatureExtractor(max_keypoints=40)(img).xy
-    still = displacement_since(gray, gray, xy)
-    assert np.nanmax(still) < 0.05 and np.isfinite(still).mean() > 0.9
+    still = positions_before(gray, gray, xy)
+    ok = np.isfinite(still).all(axis=1)
+    assert ok.mean() > 0.9 and np.abs(still[ok] - xy[ok]).max() < 0.05
     moved = np.roll(gray, 3, axis=1)  # the scene moved 3 px right since the previous image
     inner = (xy[:, 0] > 10) & (xy[:, 0] < gray.shape[1] - 10)
-    d = displacement_since(gray, moved, xy[inner] + np.array([3.0, 0.0], np.float32))
-    assert np.isfinite(d).mean() > 0.8
-    np.testing.assert_allclose(np.nanmedian(d), 3.0, atol=0.2)
+    now = xy[inner] + np.array([3.0, 0.0], np.float32)
+    before = positions_before(gray, moved, now)
+    ok = np.isfinite(before).all(axis=1)
+    assert ok.mean() > 0.8
+    np.testing.assert_allclose(np.median(now[ok] - before[ok], axis=0), [3.0, 0.0], atol=0.2)

@@ -56,3 +56,27 @@ def test_frame_labels_are_mostly_right(videos: list[data.PreparedVideo]) -> None
     assert labelled >= 0.3 * frames, (labelled, frames)
     for side, h in hits.items():
         assert len(h) and np.mean(h) >= 0.7, (side, np.mean(h) if h else None)
+
+
+def test_tool_labels_can_be_kept_to_moving_features(videos: list[data.PreparedVideo]) -> None:
+    goals = mining.find_goals(videos)
+    fast_only = mining.MiningConfig(tool_min_speed=20.0)  # the synthetic hammer moves fast
+    kept = dropped = 0
+    for v in videos:
+        for t in range(int(0.8 * v.n_frames)):
+            every = mining.frame_labels(v, t, goals[v.camera], 12.0)
+            fast = mining.frame_labels(v, t, goals[v.camera], 12.0, fast_only)
+            n = int(v.count[t])
+            d = np.linalg.norm(v.xy_next[t, :n] - v.xy[t, :n], axis=1)
+            speed = np.where(v.ok_next[t, :n], d, 0.0) * (0.1 / v.dt_next) \
+                / mining.scale_for(v.size)
+            # exactly the slow tool features go; the target side is not touched
+            np.testing.assert_array_equal(fast.tool, every.tool[speed[every.tool] >= 20.0])
+            assert (speed[fast.tool_lines] >= 20.0).all()
+            np.testing.assert_array_equal(fast.target, every.target)
+            np.testing.assert_array_equal(fast.target_lines, every.target_lines)
+            kept += len(fast.tool)
+            dropped += len(every.tool) - len(fast.tool)
+    assert kept > 0 and dropped > 0, (kept, dropped)
+    with pytest.raises(ValueError, match="tool_min_speed"):
+        mining.MiningConfig(tool_min_speed=-1.0)

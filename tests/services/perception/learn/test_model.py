@@ -1,16 +1,18 @@
-"""The inference model's image history: the motion node input at run time."""
+"""The inference model's image history: the motion node input and the followed choice."""
 
 from __future__ import annotations
 
 import numpy as np
+import torch
 from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions
 from covgs_shared.task import load_task
 from synth import SynthDataset
 
 
-def _model(use_motion: bool) -> TaskModel:
+def _model(use_motion: bool, stick: float = 2.0, seed: int = 0) -> TaskModel:
     task = load_task("hammering")
-    cfg = ModelConfig(run_keypoints=60, use_motion=use_motion)
+    cfg = ModelConfig(run_keypoints=60, use_motion=use_motion, stick=stick)
+    torch.manual_seed(seed)
     return TaskModel(task, cfg, build_functions(task, cfg))
 
 
@@ -34,8 +36,63 @@ def test_motion_comes_from_the_cameras_previous_image_and_its_stamp() -> None:
     assert len(blocks) == len(m.task.constraints)
 
 
-def test_a_model_without_motion_keeps_no_history() -> None:
+def test_a_model_without_motion_or_stick_keeps_no_history() -> None:
     img = next(iter(SynthDataset("A", 1).frames(0))).images["cam0"]
-    m = _model(False)
+    m = _model(False, stick=0.0)
     m.features(img, "cam0", 1.0)
-    assert m.features(np.roll(img, 4, axis=1), "cam0", 1.1).motion is None
+    later = m.features(np.roll(img, 4, axis=1), "cam0", 1.1)
+    assert later.motion is None and later.xy_before is None
+    with_stick = _model(False)
+    with_stick.features(img, "cam0", 1.0)
+    later = with_stick.features(np.roll(img, 4, axis=1), "cam0", 1.1)
+    assert later.motion is None and later.xy_before is not None
+
+
+def _pixels(m: TaskModel, img: np.ndarray, stamp: float) -> list[np.ndarray]:
+    return [b.pixels for b in m.select({"cam0": img}, stamp=stamp)]
+
+
+def _flip_selectors(m: TaskModel) -> None:
+    """Other scores for the same images: the selectors' last layer negated."""
+    with torch.no_grad():
+        for fn in m._fns:
+            last = fn.selector.mlp[-1]
+            last.weight.neg_()
+            last.bias.neg_()
+
+
+def test_a_strong_stick_keeps_the_previous_choice_as_the_scene_moves() -> None:
+    frames = iter(SynthDataset("A", 1).frames(0))
+    img = np.ascontiguousarray(next(frames).images["cam0"])
+    moved = np.ascontiguousarray(np.roll(img, 3, axis=1))
+    fresh = _model(False, stick=0.0)
+    _pixels(fresh, img, 1.0)
+    _flip_selectors(fresh)
+    afresh = _pixels(fresh, moved, 1.1)
+
+    sticky = _model(False, stick=1e3)
+    first = _pixels(sticky, img, 1.0)
+    _flip_selectors(sticky)
+    kept = _pixels(sticky, moved, 1.1)
+    # the flipped scores choose otherwise in at least one constraint; the stick overrides that
+    # and follows the first choice 3 px to the right
+    assert any(not np.allclose(a, f + [3.0, 0.0], atol=3.0) for a, f in zip(afresh, first, strict=True))
+    for k, f in zip(kept, first, strict=True):
+        np.testing.assert_allclose(k, f + [3.0, 0.0], atol=3.0)
+    # a new video: nothing to follow, the flipped scores decide
+    sticky.reset_motion()
+    for a, b in zip(_pixels(sticky, moved, 1.1), afresh, strict=True):
+        np.testing.assert_allclose(a, b)
+
+
+def test_a_choice_that_cannot_be_followed_is_made_afresh() -> None:
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+    other = np.ascontiguousarray(np.flipud(img))  # no feature of the first choice is near
+    sticky, fresh = _model(False, stick=1e3), _model(False, stick=0.0)
+    _pixels(sticky, img, 1.0)
+    for a, b in zip(_pixels(sticky, other, 1.1), _pixels(fresh, other, 1.1), strict=True):
+        np.testing.assert_allclose(a, b)
+    # a gap longer than MOTION_MAX_GAP forgets the choice as well
+    _pixels(sticky, img, 5.0)
+    for a, b in zip(_pixels(sticky, img, 9.0), _pixels(fresh, img, 9.0), strict=True):
+        np.testing.assert_allclose(a, b)
