@@ -66,6 +66,8 @@ class MiningConfig:
     rigid_px: float = 60.0  # movers ending this near g carry the tool's motion
     rigid_match_px: float = 6.0  # features this near g mapped back into frame t are the tool's
     angle_bins: int = 90  # over 180 degrees
+    target_parallel: bool = True  # target lines within parallel_deg of the axis as well (near
+    # it is not enough: a 12 px line with both ends within 4 px of it can be 33 deg off)
     tool_min_speed: float = 0.0  # tool labels only on features moving at least this fast
     # (px per MOTION_DT in a 640 x 480 view, as the motion input sees it; 0: every speed)
 
@@ -292,8 +294,11 @@ def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
                  cfg: MiningConfig | None = None) -> FrameLabels:
     """The features of frame ``t`` that the demonstration says are the task's (module doc):
     PP target = static features at ``g``; PP tool = the movers that end nearest ``g``; LL tool
-    = pairs of movers that end on the goal axis on the tool side; LL target = pairs of static
-    features on the axis on the target side (the first one at ``g``)."""
+    = pairs of movers that end on the goal axis on the tool side, parallel to it; LL target =
+    pairs of static features on the axis on the target side (the first one at ``g``), parallel
+    to it (``target_parallel``). With ``tool_min_speed`` the tool's features (PP and LL) are
+    only those moving at least that fast in frame ``t``: the demonstrations' still moments
+    gave a sixth of the PP tool labels, and most of its wrong ones."""
     cfg = cfg or MiningConfig()
     movers, static = _movers_static(v, t, cfg)
     xy, xf = v.xy[t], v.xy_final[t]
@@ -323,5 +328,9 @@ def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
     gl = _pairs(on_target, xy, min_line_length)
     if len(gl) and len(target):  # the target line starts at the goal point (the nail's top)
         gl = gl[np.isin(gl, target).any(axis=1)]
+    if len(gl) and cfg.target_parallel:  # and runs along the axis, not just near it
+        d = xy[gl[:, 1]] - xy[gl[:, 0]]
+        cos = np.abs(d @ u) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        gl = gl[cos >= np.cos(np.radians(cfg.parallel_deg))]
     return FrameLabels(np.sort(tool).astype(np.int64), np.sort(target).astype(np.int64),
                        tl, gl)

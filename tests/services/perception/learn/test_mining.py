@@ -80,3 +80,21 @@ def test_tool_labels_can_be_kept_to_moving_features(videos: list[data.PreparedVi
     assert kept > 0 and dropped > 0, (kept, dropped)
     with pytest.raises(ValueError, match="tool_min_speed"):
         mining.MiningConfig(tool_min_speed=-1.0)
+
+
+def test_target_lines_run_along_the_axis(videos: list[data.PreparedVideo]) -> None:
+    goals = mining.find_goals(videos)
+    near_only = mining.MiningConfig(target_parallel=False)
+    fewer = 0
+    for v in videos:
+        u = goals[v.camera].direction
+        for t in range(int(0.8 * v.n_frames)):
+            lab = mining.frame_labels(v, t, goals[v.camera], 12.0)
+            loose = mining.frame_labels(v, t, goals[v.camera], 12.0, near_only)
+            assert {tuple(r) for r in lab.target_lines} <= {tuple(r) for r in loose.target_lines}
+            fewer += len(loose.target_lines) - len(lab.target_lines)
+            if len(lab.target_lines):
+                d = v.xy[t, lab.target_lines[:, 1]] - v.xy[t, lab.target_lines[:, 0]]
+                cos = np.abs(d @ u) / np.linalg.norm(d, axis=1)
+                assert (cos >= np.cos(np.radians(mining.MiningConfig().parallel_deg)) - 1e-9).all()
+    assert fewer > 0  # near the axis but across it: what the check removes
