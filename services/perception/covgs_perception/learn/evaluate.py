@@ -33,7 +33,7 @@ from covgs_shared.task import ConstraintSpec
 
 from covgs_perception.learn import data, graphs
 from covgs_perception.learn.features import Features
-from covgs_perception.learn.model import Selection, TaskModel, load_model
+from covgs_perception.learn.model import Selection, TaskModel, ensemble, load_model
 
 MARGIN_PX = 4.0
 ANGLE_DEG = 10.0
@@ -312,7 +312,8 @@ def write_report(ev: dict[str, Any], json_path: Path, model_info: dict[str, Any]
 def selection_main(argv: list[str] | None = None, prog: str = "covgs eval selection") -> int:
     ap = argparse.ArgumentParser(prog=prog, description="Acc / ConAcc of constraint selection "
                                  "on robot videos, against a random selector and hand tracking")
-    ap.add_argument("--model", required=True)
+    ap.add_argument("--model", required=True, nargs="+",
+                    help="model file; several: their ensemble (the mean of their scores)")
     ap.add_argument("--videos", nargs="+", required=True, help="dataset folders")
     ap.add_argument("--json", required=True, help="output JSON (the report is written beside)")
     ap.add_argument("--seed", type=int, default=0)
@@ -326,7 +327,7 @@ def selection_main(argv: list[str] | None = None, prog: str = "covgs eval select
 
     torch.set_num_threads(a.threads)
     try:
-        model = load_model(a.model)
+        model = ensemble([load_model(p) for p in a.model])
     except (OSError, ValueError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
@@ -345,7 +346,7 @@ def selection_main(argv: list[str] | None = None, prog: str = "covgs eval select
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"results": ev["results"], "videos": ev["videos"],
                                "model": model.info.get("model_id"),
-                               "model_path": str(a.model)}, indent=2))
+                               "model_path": " ".join(a.model)}, indent=2))
     rp = write_report(ev, out, model.info)
     print(report_table(ev["results"]))
     print(f"wrote {out} and {rp}")

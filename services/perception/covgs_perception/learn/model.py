@@ -27,8 +27,10 @@ wins only when it scores that much better: the selection stops flipping between 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -48,7 +50,7 @@ from covgs_perception.learn.features import (
     motion_feature,
     positions_before,
 )
-from covgs_perception.learn.nn import PruneSizes, TaskFunction
+from covgs_perception.learn.nn import EnsembleFunction, PruneSizes, TaskFunction
 
 FORMAT = "covgs-task-model/1"
 MOTION_MAX_GAP = 1.0  # seconds: an older previous image says nothing about the motion now
@@ -75,6 +77,11 @@ class ModelConfig:
     # per role (tool part, target part) on top of its score; 0 selects every frame afresh
     stick: float = 2.0
     stick_radius: float = 6.0  # px in a 640 x 480 view: "the same feature as before"
+
+
+#: ModelConfig fields that only steer the selection at run time (members may differ in them)
+RUN_TIME = ("run_keypoints", "run_nodes", "run_lines", "min_line_length", "stick",
+            "stick_radius")
 
 
 @dataclass
@@ -105,12 +112,41 @@ class Selection:
                                pixels=self.pixels[0], scores=self.probs)
 
 
-def build_functions(task: TaskSpec, cfg: ModelConfig) -> torch.nn.ModuleList:
+def build_functions(task: TaskSpec, cfg: ModelConfig, members: int = 1) -> torch.nn.ModuleList:
+    """One task function per constraint (an :class:`EnsembleFunction` of ``members``)."""
+    def one(kind: str) -> TaskFunction:
+        return TaskFunction(kind, cfg.hidden, cfg.z_dim, cfg.mp_steps, cfg.use_desc,
+                            cfg.use_coords, cfg.use_motion)
+
+    if members < 1:
+        raise ValueError("members must be >= 1")
     return torch.nn.ModuleList([
-        TaskFunction(c.kind, cfg.hidden, cfg.z_dim, cfg.mp_steps, cfg.use_desc, cfg.use_coords,
-                     cfg.use_motion)
+        one(c.kind) if members == 1 else EnsembleFunction([one(c.kind) for _ in range(members)])
         for c in task.constraints
     ])
+
+
+def ensemble(models: list[TaskModel]) -> TaskModel:
+    """The mean of models of one task and architecture (trained with other seeds or data),
+    with the first one's run-time settings. A single model is returned as it is."""
+    if len(models) == 1:
+        return models[0]
+    first = models[0]
+    arch = {k: v for k, v in vars(first.cfg).items() if k not in RUN_TIME}
+    for m in models[1:]:
+        if m.task != first.task or {k: v for k, v in vars(m.cfg).items()
+                                    if k not in RUN_TIME} != arch:
+            raise ValueError("an ensemble needs models of one task and architecture")
+    fns = torch.nn.ModuleList([
+        EnsembleFunction([f for m in models for f in _members(m._fns[i])])
+        for i in range(len(first.task.constraints))])
+    info = new_info({"members": [m.info.get("model_id") for m in models],
+                     "metrics": first.info.get("metrics", {})})
+    return TaskModel(first.task, dataclasses.replace(first.cfg), fns, info)
+
+
+def _members(fn: TaskFunction) -> list[TaskFunction]:
+    return list(fn._each()) if isinstance(fn, EnsembleFunction) else [fn]
 
 
 def feature_tensors(feats: Features
@@ -129,13 +165,18 @@ class TaskModel:
         self.functions = functions.eval()
         self._fns: list[TaskFunction] = [cast(TaskFunction, f) for f in functions]
         self.info: dict[str, Any] = dict(info or {})
-        self.extractor = FeatureExtractor(cfg.run_keypoints, cfg.patch_size,
-                                          grid=tuple(cfg.grid) if cfg.grid else None,
-                                          fine=cfg.fine_grid)
+        self.extractor = self._new_extractor()
+        self._extractors: dict[str, FeatureExtractor] = {"": self.extractor}
+        self._pool: ThreadPoolExecutor | None = None
         self.sizes = PruneSizes(nodes=cfg.run_nodes, lines=cfg.run_lines,
                                 min_line_length=cfg.min_line_length)
         self._previous: dict[str, tuple[float | None, np.ndarray]] = {}
         self._picks: dict[str, list[np.ndarray | None]] = {}  # camera -> last choice per constraint
+
+    def _new_extractor(self) -> FeatureExtractor:
+        cfg = self.cfg
+        return FeatureExtractor(cfg.run_keypoints, cfg.patch_size,
+                                grid=tuple(cfg.grid) if cfg.grid else None, fine=cfg.fine_grid)
 
     @property
     def keeps_history(self) -> bool:
@@ -146,7 +187,9 @@ class TaskModel:
         """The image's features; with image history (``use_motion`` or ``stick``) also where
         they were in the camera's previous image (which this call then replaces) and, with
         ``use_motion``, how fast they move."""
-        feats = self.extractor(image)
+        if camera not in self._extractors:  # one each: the cameras run in parallel threads
+            self._extractors[camera] = self._new_extractor()
+        feats = self._extractors[camera](image)
         if not self.keeps_history:
             return feats
         gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
@@ -235,11 +278,19 @@ class TaskModel:
     def select_with_z(self, images: dict[str, np.ndarray], top_p: int = 1,
                       stamp: float | None = None) -> list[Selection]:
         """Selections (with the top instances' embeddings z) per camera, camera-major."""
-        out = []
-        for cam in sorted(images):
-            feats = self.features(np.asarray(images[cam]), cam, stamp)
-            out += self.select_features(feats, cam, top_p)
-        return out
+        def one(cam: str) -> list[Selection]:
+            return self.select_features(self.features(np.asarray(images[cam]), cam, stamp),
+                                        cam, top_p)
+
+        cams = sorted(images)
+        if len(cams) < 2:
+            return [s for cam in cams for s in one(cam)]
+        # the cameras in parallel: OpenCV and torch release the GIL, and each camera has its
+        # own extractor and history (about 1.6x faster for two cameras on 2 cores)
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=len(cams),
+                                            thread_name_prefix="covgs-camera")
+        return [s for sel in self._pool.map(one, cams) for s in sel]
 
     def select(self, images: dict[str, np.ndarray], top_p: int = 1,
                stamp: float | None = None) -> list[ConstraintBlock]:
@@ -250,8 +301,9 @@ class TaskModel:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         constraints = [[c.form, c.tool, c.target] for c in self.task.constraints]
+        members = len(_members(self._fns[0]))
         blob = {"format": FORMAT, "task": self.task.name, "constraints": constraints,
-                "model_config": vars(self.cfg),
+                "model_config": vars(self.cfg), "members": members,
                 "state": self.functions.state_dict(), "info": self.info}
         tmp = path.with_suffix(path.suffix + ".tmp")
         torch.save(blob, tmp)
@@ -279,6 +331,6 @@ def load_model(path: str | Path) -> TaskModel:
         raise ValueError(f"{path} is not a covgs task model ({FORMAT})")
     cfg = ModelConfig(**blob["model_config"])
     task = TaskSpec(str(blob["task"]), tuple(ConstraintSpec(*c) for c in blob["constraints"]))
-    fns = build_functions(task, cfg)
+    fns = build_functions(task, cfg, int(blob.get("members", 1)))
     fns.load_state_dict(blob["state"])
     return TaskModel(task, cfg, fns, blob.get("info", {}))

@@ -248,8 +248,8 @@ class TaskFunction(nn.Module):
         self.struct = graphs.structure(kind)
         self.nodes = NodeEncoder(hidden, use_desc, use_coords, use_motion)
         self.node_head = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 2))
-        self.line_head = LineScorer(hidden) if any(len(g) == 2 for g in self.struct.groups) \
-            else None
+        has_lines = any(len(g) == 2 for g in self.struct.groups)
+        self.line_head: nn.Module | None = LineScorer(hidden) if has_lines else None
         self.encoder = GraphEncoder(self.struct, hidden, z_dim, steps)
         self.selector = Selector(z_dim, hidden)
 
@@ -356,3 +356,69 @@ def combine_parts(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarra
         for j in range(b.shape[1]):
             keep &= a[:, i] != b[:, j]
     return np.concatenate([a, b], axis=1)[keep].astype(np.int64), np.stack([ia, ib], -1)[keep]
+
+
+class _MeanLineHead(nn.Module):
+    """The members' line scores, averaged; h0 is the members' node inputs side by side."""
+
+    def __init__(self, heads: list[nn.Module], hidden: int) -> None:
+        super().__init__()
+        self.heads = nn.ModuleList(heads)
+        self.hidden = hidden
+
+    def forward(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
+                lines: torch.Tensor) -> torch.Tensor:
+        hs = h0.split(self.hidden, dim=-1)
+        return torch.stack([head(h, coords, node_scores, lines)
+                            for head, h in zip(self.heads, hs, strict=True)]).mean(0)
+
+
+class EnsembleFunction(TaskFunction):
+    """T_k as the mean of M independently trained task functions of the same kind.
+
+    .. math::
+        s_i = \\tfrac{1}{M} \\sum_m s^{(m)}_i, \\qquad
+        b = \\tfrac{1}{M} \\sum_m \\big(U^{(m)}(E^{(m)}(\\cdot)) + \\text{parts}^{(m)}\\big)
+
+    Node and line scores, and so the pruning, are the members' averages (a line's score is
+    linear in its nodes' scores, so averaging the node scores first gives the same). Runs of
+    one configuration differ much from seed to seed; their mean ranks more steadily. ``z`` is
+    the first member's.
+
+    Shapes: as :class:`TaskFunction`; the node inputs ``h0`` it hands around are the members'
+    side by side, (N, M * H).
+    """
+
+    def __init__(self, members: list[TaskFunction]) -> None:
+        nn.Module.__init__(self)
+        if not members or len({m.kind for m in members}) != 1:
+            raise ValueError("an ensemble needs members of one constraint kind")
+        self.kind = members[0].kind
+        self.struct = members[0].struct
+        self.members = nn.ModuleList(members)
+        self.hidden = members[0].encoder.role.embedding_dim
+        heads = [m.line_head for m in members]
+        self.line_head = (None if heads[0] is None
+                          else _MeanLineHead([h for h in heads if h is not None], self.hidden))
+        self.encoder = members[0].encoder  # for z_dim
+
+    def _each(self) -> list[TaskFunction]:
+        return [m for m in self.members if isinstance(m, TaskFunction)]
+
+    def node_inputs(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor,
+                    motion: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        outs = [m.node_inputs(patches, bits, coords, motion) for m in self._each()]
+        return (torch.cat([h for h, _ in outs], dim=-1),
+                torch.stack([s for _, s in outs]).mean(0))
+
+    def score(self, h0: torch.Tensor, coords: torch.Tensor, cand: Candidates
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        if len(cand.inst) == 0:
+            return h0.new_zeros(0), h0.new_zeros(0, self.encoder.z_dim)
+        idx = torch.as_tensor(cand.inst)
+        bs, zs = [], []
+        for m, h in zip(self._each(), h0.split(self.hidden, dim=-1), strict=True):
+            z = m.encoder(h[idx], coords[idx])
+            bs.append(m.selector(z))
+            zs.append(z)
+        return torch.stack(bs).mean(0) + cand.part, zs[0]

@@ -35,7 +35,14 @@ from covgs_shared.task import ConstraintSpec, TaskSpec, load_task
 
 from covgs_perception.learn import data, graphs, mining, objectives
 from covgs_perception.learn.features import desc_bits, motion_feature
-from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions, new_info
+from covgs_perception.learn.model import (
+    ModelConfig,
+    TaskModel,
+    build_functions,
+    ensemble,
+    load_model,
+    new_info,
+)
 from covgs_perception.learn.nn import Candidates, PruneSizes, TaskFunction, combine_parts
 
 
@@ -117,6 +124,9 @@ class TrainConfig:
     train_keypoints: int = 0  # agreement: features of a frame per order step (0: all; a
     # subset of 320 runs 1.7x faster, but its runs vary more with the seed)
     prep_workers: int = 2  # processes that prepare dataset folders (1: in this process)
+    ensemble: int = 1  # members trained with seeds seed, seed + 1, ...; the model is their
+    # mean (EnsembleFunction): runs differ much from seed to seed, their mean less
+    ensemble_workers: int = 2  # processes that train the members (one thread each)
     label_min_speed: float = 0.0  # agreement: tool labels only where the tool moves this
     # fast (px per 0.1 s in 640 x 480, MiningConfig.tool_min_speed); 0: at any speed
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
@@ -166,6 +176,10 @@ class TrainConfig:
         need(self.lambda_move >= 0, "lambda_move", "must be >= 0")
         need(self.targets in TARGETS, "targets", f"must be one of {', '.join(TARGETS)}")
         need(self.lambda_node >= 0, "lambda_node", "must be >= 0")
+        need(isinstance(self.ensemble, int) and self.ensemble >= 1, "ensemble",
+             "must be an integer >= 1")
+        need(isinstance(self.ensemble_workers, int) and self.ensemble_workers >= 1,
+             "ensemble_workers", "must be an integer >= 1")
         need(isinstance(self.prep_workers, int) and self.prep_workers >= 1, "prep_workers",
              "must be an integer >= 1")
         need(self.label_min_speed >= 0, "label_min_speed", "must be >= 0")
@@ -489,6 +503,14 @@ def _agreement_frame(fn: TaskFunction, fr: dict[str, Any], h0: torch.Tensor, ns:
 
 # --------------------------------------------------------------------------- the run
 
+#: TrainConfig fields that do not change what a run computes (a checkpoint resumes across them)
+_NOT_IDENTITY = ("cache_dir", "prep_workers", "ensemble_workers", "threads")
+
+
+def _identity(config: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in config.items() if k not in _NOT_IDENTITY}
+
+
 def _log(cb: TrainCallbacks | None, line: str) -> None:
     if cb and cb.on_log:
         cb.on_log(line)
@@ -510,6 +532,8 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     from it (same result as an uninterrupted run).
     """
     config.validate()
+    if config.ensemble > 1:
+        return _train_ensemble(config, datasets, Path(out), callbacks, checkpoint, resume)
     t_start = time.monotonic()
     out = Path(out)
     cb = callbacks
@@ -556,7 +580,7 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     ckpt = Path(checkpoint) if checkpoint is not None else None
     if resume and ckpt is not None and ckpt.exists():
         st = torch.load(ckpt, map_location="cpu", weights_only=False)
-        if st["config"] != config.to_dict():
+        if _identity(st["config"]) != _identity(config.to_dict()):
             raise ValueError(f"checkpoint {ckpt} was written with another configuration")
         fns.load_state_dict(st["fns"])
         sim_fns.load_state_dict(st["sim_fns"])
@@ -616,6 +640,116 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     if ckpt is not None:
         save_ckpt(config.steps)
     _log(cb, f"wrote {out} in {metrics['train_seconds']:.0f}s")
+    return TrainResult(out, metrics, config.steps, metrics["train_seconds"], curves)
+
+
+# --------------------------------------------------------------------------- ensembles
+
+def _member_out(out: Path, i: int) -> Path:
+    return out.with_name(f"{out.stem}.member{i}{out.suffix}")
+
+
+def _train_member(config: dict[str, Any], datasets: list[str], out: str, checkpoint: str | None,
+                  resume: bool, member: int, events: Any, stop: Any) -> dict[str, float]:
+    """One member's run in its own process; its progress goes to the parent as events."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+    def put(kind: str, *payload: Any) -> None:
+        events.put((member, kind, payload))
+
+    cb = TrainCallbacks(on_progress=lambda s, t: put("progress", s, t),
+                        on_metric=lambda k, v, s: put("metric", k, v, s),
+                        on_log=lambda line: put("log", line), should_stop=stop.is_set)
+    res = train(TrainConfig.from_dict(config), datasets, out, cb, checkpoint, resume)
+    return res.metrics
+
+
+def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
+                    cb: TrainCallbacks | None, checkpoint: str | Path | None, resume: bool
+                    ) -> TrainResult:
+    """``config.ensemble`` members in ``ensemble_workers`` processes, each a full run with its
+    own seed (and checkpoint, so that a stopped ensemble resumes member by member), then one
+    model file of their mean. Progress counts every member's steps; the metrics and the loss
+    curves are the first member's, the final metrics also each member's."""
+    import multiprocessing
+    import queue
+    import tempfile
+    from concurrent.futures import ProcessPoolExecutor
+
+    t_start = time.monotonic()
+    paths = [str(d) for d in datasets if isinstance(d, str | Path)]
+    if len(paths) != len(datasets):
+        raise ValueError("an ensemble is trained from dataset folders")
+    own_cache = None
+    if config.cache_dir is None:  # the members share one preparation
+        own_cache = tempfile.TemporaryDirectory(prefix="covgs-prep-")
+    cache = config.cache_dir or (own_cache.name if own_cache else None)
+    _prepare_in_parallel(paths, dataclasses.replace(config, cache_dir=cache), cb)
+    base = dataclasses.replace(config, ensemble=1, cache_dir=cache, prep_workers=1)
+    m = config.ensemble
+    ctx = multiprocessing.get_context("spawn")
+    total = m * config.steps
+    done = [0] * m
+    try:
+        with ctx.Manager() as mgr, ProcessPoolExecutor(min(m, config.ensemble_workers),
+                                                       mp_context=ctx) as ex:
+            events, stop = mgr.Queue(), mgr.Event()
+            futs = [ex.submit(_train_member, dataclasses.replace(base, seed=config.seed + i)
+                              .to_dict(), paths, str(_member_out(out, i)),
+                              None if checkpoint is None else
+                              str(_member_out(Path(checkpoint), i)), resume, i, events, stop)
+                    for i in range(m)]
+            while True:
+                finished = all(f.done() for f in futs)
+                if cb and cb.should_stop and cb.should_stop():
+                    stop.set()
+                try:
+                    while True:
+                        i, kind, payload = events.get_nowait()
+                        if kind == "progress":
+                            done[i] = payload[0]
+                            if cb and cb.on_progress:
+                                cb.on_progress(sum(done), total)
+                        elif kind == "metric" and i == 0 and cb and cb.on_metric:
+                            cb.on_metric(*payload)
+                        elif kind == "log":
+                            _log(cb, f"[member {i}] {payload[0]}")
+                except queue.Empty:
+                    pass
+                if finished:
+                    break
+                time.sleep(0.2)
+            stopped = [f for f in futs if isinstance(f.exception(), TrainingStopped)]
+            if stopped:
+                raise TrainingStopped(f"stopped ({len(stopped)} of {m} members)")
+            member_metrics = [f.result() for f in futs]
+    finally:
+        if own_cache is not None:
+            own_cache.cleanup()
+    members = [load_model(_member_out(out, i)) for i in range(m)]
+    model = ensemble(members)
+    metrics = dict(member_metrics[0])
+    for i, mm in enumerate(member_metrics):
+        metrics.update({f"member{i}/{k}": v for k, v in mm.items() if not k.startswith("member")})
+    metrics["train_seconds"] = time.monotonic() - t_start
+    model.info = new_info({"config": config.to_dict(), "datasets": members[0].info["datasets"],
+                           "dataset_names": members[0].info["dataset_names"],
+                           "metrics": metrics, "objects": members[0].info["objects"],
+                           "members": [mb.info["model_id"] for mb in members]})
+    model.save(out)
+    curves = None
+    for suffix in (".curves.json", ".curves.png"):
+        first = _member_out(out, 0).with_suffix(suffix)
+        if first.exists():
+            first.replace(out.with_suffix(suffix))
+            curves = out.with_suffix(suffix) if suffix == ".curves.png" else curves
+    for i in range(m):
+        for f in (_member_out(out, i), *(_member_out(out, i).with_suffix(x)
+                                         for x in (".curves.json", ".curves.png"))):
+            f.unlink(missing_ok=True)
+    _log(cb, f"wrote the ensemble of {m} to {out} in {metrics['train_seconds']:.0f}s")
     return TrainResult(out, metrics, config.steps, metrics["train_seconds"], curves)
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -163,3 +164,17 @@ class SynthDataset:
                           points_px=points_px, radii=dict(RADII), hammer=self.hammer,
                           frame_id=t)
             yield Frame(t, t / self.fps, images, truth, None)
+
+
+def write_folder(ds: SynthDataset, root: Path) -> Path:
+    """The synthetic episodes as a dataset folder of the real format (for code that takes
+    folders, such as the processes of an ensemble's training)."""
+    from covgs_shared.dataset import DatasetWriter
+
+    with DatasetWriter(root, fps=int(ds.fps), cameras=ds.cameras,
+                       info={"task": "hammering"}) as w:
+        for ep in ds.episodes:
+            for fr in ds.frames(ep.index):
+                w.add_frame(fr.images, fr.truth)
+            w.end_episode({"hammer": ds.hammer, "kind": ds.kind})
+    return root

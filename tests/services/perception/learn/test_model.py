@@ -2,9 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 import torch
-from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions
+from covgs_perception.learn.model import (
+    ModelConfig,
+    TaskModel,
+    build_functions,
+    ensemble,
+    feature_tensors,
+    load_model,
+)
 from covgs_shared.task import load_task
 from synth import SynthDataset
 
@@ -96,3 +106,41 @@ def test_a_choice_that_cannot_be_followed_is_made_afresh() -> None:
     _pixels(sticky, img, 5.0)
     for a, b in zip(_pixels(sticky, img, 9.0), _pixels(fresh, img, 9.0), strict=True):
         np.testing.assert_allclose(a, b)
+
+
+def test_an_ensemble_averages_its_members_and_survives_a_round_trip(tmp_path: Path) -> None:
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+    a, b = _model(False, stick=0.0, seed=1), _model(False, stick=0.0, seed=2)
+    both = ensemble([a, b])
+    assert ensemble([a]) is a
+    feats = a.features(img)
+    tensors = feature_tensors(feats)
+    for fa, fb, fe in zip(a._fns, b._fns, both._fns, strict=True):
+        _, sa = fa.node_inputs(*tensors)
+        _, sb = fb.node_inputs(*tensors)
+        _, se = fe.node_inputs(*tensors)
+        torch.testing.assert_close(se, (sa + sb) / 2)
+    # two copies of one model select what it selects
+    twice = ensemble([a, _model(False, stick=0.0, seed=1)])
+    for x, y in zip(twice.select({"cam0": img}), a.select({"cam0": img}), strict=True):
+        np.testing.assert_allclose(x.pixels, y.pixels)
+        np.testing.assert_allclose(x.error, y.error, rtol=1e-5)
+    path = both.save(tmp_path / "ens.pt")
+    back = load_model(path)
+    for x, y in zip(back.select({"cam0": img}), both.select({"cam0": img}), strict=True):
+        np.testing.assert_allclose(x.pixels, y.pixels)
+    with pytest.raises(ValueError, match="architecture"):
+        ensemble([a, _model(True, stick=0.0)])
+
+
+def test_cameras_selected_in_parallel_match_one_by_one() -> None:
+    frames = list(zip(range(3), SynthDataset("A", 1, cameras=2).frames(0), strict=False))
+    together, apart = _model(True), _model(True)
+    for i, fr in frames:
+        both = together.select(fr.images, stamp=i * 0.1)
+        one = [b for cam in sorted(fr.images)
+               for b in apart.select({cam: fr.images[cam]}, stamp=i * 0.1)]
+        assert [b.camera for b in both] == ["cam0", "cam0", "cam1", "cam1"]
+        for x, y in zip(both, one, strict=True):
+            np.testing.assert_allclose(x.pixels, y.pixels)
+            np.testing.assert_allclose(x.scores, y.scores, rtol=1e-5)

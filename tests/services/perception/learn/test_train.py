@@ -10,7 +10,7 @@ import torch
 from covgs_perception.learn.evaluate import evaluate_selection
 from covgs_perception.learn.model import load_model
 from covgs_perception.learn.train import TrainCallbacks, TrainConfig, TrainingStopped, train
-from synth import SynthDataset
+from synth import SynthDataset, write_folder
 
 SMALL = {"batch_frames": 4, "sim_batch_frames": 4, "max_keypoints": 48, "train_nodes": 8,
          "explore_nodes": 8, "train_lines": 8, "explore_lines": 8, "run_keypoints": 60,
@@ -86,3 +86,38 @@ def test_tiny_training_lowers_the_objective_and_beats_random(tmp_path: Path,
            if r["constraint"] == "point_to_point"}
     for h in "AB":
         assert acc[("covgs", h)] > acc[("random", h)] + 0.2, acc
+
+
+@pytest.mark.slow
+def test_an_ensemble_trains_its_members_in_processes_and_resumes(tmp_path: Path,
+                                                                 cache_dir: str) -> None:
+    folders = [write_folder(ds, tmp_path / f"ds{i}") for i, ds in enumerate(_data())]
+    cfg = TrainConfig.from_dict({**SMALL, "steps": 4, "checkpoint_every": 2, "ensemble": 2,
+                                 "cache_dir": cache_dir, "seed": 5})
+    calls = {"n": 0}
+
+    def stop() -> bool:
+        calls["n"] += 1
+        return calls["n"] >= 2
+
+    ck = tmp_path / "e.ckpt"
+    with pytest.raises(TrainingStopped):
+        train(cfg, folders, tmp_path / "e.pt", TrainCallbacks(should_stop=stop), checkpoint=ck)
+    assert not (tmp_path / "e.pt").exists()
+    seen: list[tuple[int, int]] = []
+    logs: list[str] = []
+    res = train(cfg, folders, tmp_path / "e.pt",
+                TrainCallbacks(on_progress=lambda s, t: seen.append((s, t)), on_log=logs.append),
+                checkpoint=ck, resume=True)
+    assert seen[-1] == (8, 8)  # both members' steps
+    assert any(line.startswith("[member 1]") for line in logs)
+    assert "member1/train_seconds" in res.metrics
+    model = load_model(res.model_path)
+    assert len(model.info["members"]) == 2 and model.info["config"]["ensemble"] == 2
+    assert [p.name for p in tmp_path.iterdir() if "member" in p.name and p.suffix == ".pt"] == []
+    # the members are the runs of seeds 5 and 6
+    single = train(TrainConfig.from_dict({**cfg.to_dict(), "ensemble": 1, "seed": 6}),
+                   folders, tmp_path / "six.pt")
+    member1 = [p for f in model._fns for p in f.members[1].parameters()]  # type: ignore[union-attr]
+    for x, y in zip(member1, _weights(single.model_path), strict=True):
+        torch.testing.assert_close(x.detach(), y)
