@@ -21,7 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -288,11 +288,28 @@ def cache_root(cache_dir: str | Path | None) -> Path:
     return Path(env) if env else Path.home() / ".cache" / "covgs" / "learn"
 
 
+def _cache_folder(opened: OpenedDataset, cfg: PrepConfig, cache_dir: str | Path | None) -> Path:
+    return cache_root(cache_dir) / opened.hash / cfg.key()
+
+
+def _video_file(folder: Path, episode: int, camera: str) -> Path:
+    return folder / f"ep{episode:04d}_{camera}.npz"
+
+
+def is_prepared(opened: OpenedDataset, episode: int, cfg: PrepConfig,
+                cache_dir: str | Path | None = None) -> bool:
+    """Whether every camera's video of ``episode`` is in the cache."""
+    folder = _cache_folder(opened, cfg, cache_dir)
+    return all(_video_file(folder, episode, c.name).exists() for c in opened.ds.cameras)
+
+
 def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
                     cache_dir: str | Path | None = None,
-                    log: Callable[[str], None] | None = None) -> list[PreparedVideo]:
-    """Every (episode, camera) video of a dataset, prepared or read from the cache."""
-    folder = cache_root(cache_dir) / opened.hash / cfg.key()
+                    log: Callable[[str], None] | None = None,
+                    episodes: Collection[int] | None = None) -> list[PreparedVideo]:
+    """Every (episode, camera) video of a dataset (of ``episodes`` only, if given), prepared
+    or read from the cache."""
+    folder = _cache_folder(opened, cfg, cache_dir)
     folder.mkdir(parents=True, exist_ok=True)
     extractor = FeatureExtractor(cfg.max_keypoints, cfg.patch_size, grid=cfg.grid,
                                  fine=cfg.fine_grid)
@@ -300,7 +317,9 @@ def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
     size_of = {c.name: (int(c.width), int(c.height)) for c in opened.ds.cameras}
     videos: list[PreparedVideo] = []
     for ep in opened.ds.episodes:
-        files = {cam: folder / f"ep{int(ep.index):04d}_{cam}.npz" for cam in cams}
+        if episodes is not None and int(ep.index) not in episodes:
+            continue
+        files = {cam: _video_file(folder, int(ep.index), cam) for cam in cams}
         if not all(f.exists() for f in files.values()):
             if log:
                 log(f"preparing {opened.name} episode {ep.index} ({ep.length} frames)")

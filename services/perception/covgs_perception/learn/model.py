@@ -74,8 +74,10 @@ class ModelConfig:
     fine_grid: bool = False  # and one corner per tile of the grid halved (FeatureExtractor)
     use_motion: bool = False  # a node input: how fast the feature moves (needs image history)
     # run time: the previous frame's choice, followed into this frame, gets this many logits
-    # per role (tool part, target part) on top of its score; 0 selects every frame afresh
-    stick: float = 2.0
+    # per role (tool part, target part) on top of its score; 0 selects every frame afresh.
+    # Off by default: 2 raised ConAcc on the validation videos, but it failed the end-to-end
+    # trial, where the first choice is made while nothing moves yet and then held
+    stick: float = 0.0
     stick_radius: float = 6.0  # px in a 640 x 480 view: "the same feature as before"
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -124,11 +125,12 @@ class TrainConfig:
     train_keypoints: int = 0  # agreement: features of a frame per order step (0: all; a
     # subset of 320 runs 1.7x faster, but its runs vary more with the seed)
     prep_workers: int = 2  # processes that prepare dataset folders (1: in this process)
-    ensemble: int = 1  # members trained with seeds seed, seed + 1, ...; the model is their
+    ensemble: int = 2  # members trained with seeds seed, seed + 1, ...; the model is their
     # mean (EnsembleFunction): runs differ much from seed to seed, their mean less
     ensemble_workers: int = 2  # processes that train the members (one thread each)
-    label_min_speed: float = 0.0  # agreement: tool labels only where the tool moves this
-    # fast (px per 0.1 s in 640 x 480, MiningConfig.tool_min_speed); 0: at any speed
+    label_min_speed: float = 1.0  # agreement: tool labels only where the tool moves this
+    # fast (px per 0.1 s in 640 x 480, MiningConfig.tool_min_speed; 0: at any speed). The
+    # PP tool labels were 84% right at any speed, 99% with 1.0 (README)
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
@@ -671,7 +673,7 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
                     ) -> TrainResult:
     """``config.ensemble`` members in ``ensemble_workers`` processes, each a full run with its
     own seed (and checkpoint, so that a stopped ensemble resumes member by member), then one
-    model file of their mean. Progress counts every member's steps; the metrics and the loss
+    model file of their mean. Progress is the members' mean step; the metrics and the loss
     curves are the first member's, the final metrics also each member's."""
     import multiprocessing
     import queue
@@ -680,8 +682,6 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
 
     t_start = time.monotonic()
     paths = [str(d) for d in datasets if isinstance(d, str | Path)]
-    if len(paths) != len(datasets):
-        raise ValueError("an ensemble is trained from dataset folders")
     own_cache = None
     if config.cache_dir is None:  # the members share one preparation
         own_cache = tempfile.TemporaryDirectory(prefix="covgs-prep-")
@@ -690,16 +690,44 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
     base = dataclasses.replace(config, ensemble=1, cache_dir=cache, prep_workers=1)
     m = config.ensemble
     ctx = multiprocessing.get_context("spawn")
-    total = m * config.steps
     done = [0] * m
+
+    def member_ckpt(i: int) -> str | None:
+        return None if checkpoint is None else str(_member_out(Path(checkpoint), i))
+
+    if checkpoint is not None:
+        # the ensemble's own checkpoint names its members' (a job runner that resumes a job
+        # when its checkpoint file exists then resumes the members)
+        Path(checkpoint).parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"config": config.to_dict(),
+                    "members": [member_ckpt(i) for i in range(m)]}, checkpoint)
+
+    def progress(i: int, step: int) -> None:
+        done[i] = step
+        if cb and cb.on_progress:  # the members' mean step, of config.steps
+            cb.on_progress(sum(done) // m, config.steps)
+
     try:
+        if len(paths) != len(datasets) or config.ensemble_workers < 2:
+            # in this process, one member after the other (open dataset objects cannot be
+            # handed to other processes)
+            member_metrics = []
+            for i in range(m):
+                mcb = TrainCallbacks(
+                    on_progress=functools.partial(_member_progress, progress, i),
+                    on_metric=cb.on_metric if cb and i == 0 else None,
+                    on_log=functools.partial(_member_log, cb, i),
+                    should_stop=cb.should_stop if cb else None)
+                member_metrics.append(train(dataclasses.replace(base, seed=config.seed + i),
+                                            datasets, _member_out(out, i), mcb, member_ckpt(i),
+                                            resume).metrics)
+            return _merge_members(config, out, member_metrics, cb, t_start)
         with ctx.Manager() as mgr, ProcessPoolExecutor(min(m, config.ensemble_workers),
                                                        mp_context=ctx) as ex:
             events, stop = mgr.Queue(), mgr.Event()
             futs = [ex.submit(_train_member, dataclasses.replace(base, seed=config.seed + i)
-                              .to_dict(), paths, str(_member_out(out, i)),
-                              None if checkpoint is None else
-                              str(_member_out(Path(checkpoint), i)), resume, i, events, stop)
+                              .to_dict(), paths, str(_member_out(out, i)), member_ckpt(i),
+                              resume, i, events, stop)
                     for i in range(m)]
             while True:
                 finished = all(f.done() for f in futs)
@@ -709,13 +737,11 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
                     while True:
                         i, kind, payload = events.get_nowait()
                         if kind == "progress":
-                            done[i] = payload[0]
-                            if cb and cb.on_progress:
-                                cb.on_progress(sum(done), total)
+                            progress(i, payload[0])
                         elif kind == "metric" and i == 0 and cb and cb.on_metric:
                             cb.on_metric(*payload)
                         elif kind == "log":
-                            _log(cb, f"[member {i}] {payload[0]}")
+                            _member_log(cb, i, payload[0])
                 except queue.Empty:
                     pass
                 if finished:
@@ -728,6 +754,22 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
     finally:
         if own_cache is not None:
             own_cache.cleanup()
+    return _merge_members(config, out, member_metrics, cb, t_start)
+
+
+def _member_progress(progress: Callable[[int, int], None], i: int, step: int, total: int
+                     ) -> None:
+    progress(i, step)
+
+
+def _member_log(cb: TrainCallbacks | None, i: int, line: str) -> None:
+    _log(cb, f"[member {i}] {line}")
+
+
+def _merge_members(config: TrainConfig, out: Path, member_metrics: list[dict[str, float]],
+                   cb: TrainCallbacks | None, t_start: float) -> TrainResult:
+    """The members' files -> one ensemble model file at ``out`` (the members' removed)."""
+    m = len(member_metrics)
     members = [load_model(_member_out(out, i)) for i in range(m)]
     model = ensemble(members)
     metrics = dict(member_metrics[0])
@@ -753,29 +795,40 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
     return TrainResult(out, metrics, config.steps, metrics["train_seconds"], curves)
 
 
-def _prepare_one(path: str, cfg: data.PrepConfig, cache_dir: str | None) -> str:
+def _prepare_one(path: str, cfg: data.PrepConfig, cache_dir: str | None,
+                 episodes: list[int]) -> str:
     import cv2
 
     cv2.setNumThreads(1)
-    data.prepare_dataset(data.open_dataset(path), 0, cfg, cache_dir)
-    return path
+    data.prepare_dataset(data.open_dataset(path), 0, cfg, cache_dir, episodes=episodes)
+    return f"{path} episode{'s' if len(episodes) > 1 else ''} {', '.join(map(str, episodes))}"
 
 
 def _prepare_in_parallel(datasets: list[Any], config: TrainConfig,
                          cb: TrainCallbacks | None) -> None:
-    """Fill the preparation cache of dataset folders in ``prep_workers`` processes (the
-    preparation is per video and CPU-bound; the training itself then reads the cache)."""
+    """Fill the preparation cache of dataset folders in ``prep_workers`` processes, episode
+    by episode, longest first (the preparation is per video and CPU-bound; per dataset, the
+    last one ran alone on one core for a third of the time; the training reads the cache)."""
     paths = [str(d) for d in datasets if isinstance(d, str | Path)]
-    if config.prep_workers < 2 or len(paths) < 2:
+    if config.prep_workers < 2 or not paths:
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    workers = min(config.prep_workers, len(paths))
-    _log(cb, f"preparing {len(paths)} datasets in {workers} processes")
+    cfg = config.prep_config()
+    jobs = []
+    for p in paths:
+        od = data.open_dataset(p)
+        jobs += [(int(ep.length), p, int(ep.index)) for ep in od.ds.episodes
+                 if not data.is_prepared(od, int(ep.index), cfg, config.cache_dir)]
+    if len(jobs) < 2:
+        return
+    jobs.sort(key=lambda j: (-j[0], j[1], j[2]))
+    workers = min(config.prep_workers, len(jobs))
+    _log(cb, f"preparing {len(jobs)} episodes of {len(paths)} datasets in {workers} processes")
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
-        for done in ex.map(_prepare_one, paths, [config.prep_config()] * len(paths),
-                           [config.cache_dir] * len(paths)):
+        for done in ex.map(_prepare_one, [j[1] for j in jobs], [cfg] * len(jobs),
+                           [config.cache_dir] * len(jobs), [[j[2]] for j in jobs]):
             _log(cb, f"prepared {done}")
 
 

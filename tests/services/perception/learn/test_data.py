@@ -1,6 +1,9 @@
-"""Preparation: the linear track pool agrees with tracking every keypoint on its own."""
+"""Preparation: the linear track pool agrees with tracking every keypoint on its own; the
+cache is filled episode by episode."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,3 +27,16 @@ def test_track_pool_matches_exact_tracking(monkeypatch: pytest.MonkeyPatch) -> N
         assert both.sum() >= 0.8 * exact[f"ok_{k}"][valid].sum()
         d = np.linalg.norm(exact[f"xy_{k}"] - pool[f"xy_{k}"], axis=-1)[both]
         assert np.percentile(d, 95) < 1.0, k
+
+
+def test_episodes_are_prepared_one_by_one_into_the_cache(tmp_path: Path) -> None:
+    od = data.open_dataset(SynthDataset("A", 2, length=12, seed=3))
+    cfg = data.PrepConfig(48, 16, 2, 2, (4, 3))
+    cache = tmp_path / "cache"
+    assert not data.is_prepared(od, 0, cfg, cache)
+    only = data.prepare_dataset(od, 0, cfg, cache, episodes=[1])
+    assert [v.episode for v in only] == [1]
+    assert data.is_prepared(od, 1, cfg, cache) and not data.is_prepared(od, 0, cfg, cache)
+    every = data.prepare_dataset(od, 0, cfg, cache)
+    assert [v.episode for v in every] == [0, 1]
+    np.testing.assert_array_equal(every[1].xy, only[0].xy)

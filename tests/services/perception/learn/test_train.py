@@ -14,7 +14,8 @@ from synth import SynthDataset, write_folder
 
 SMALL = {"batch_frames": 4, "sim_batch_frames": 4, "max_keypoints": 48, "train_nodes": 8,
          "explore_nodes": 8, "train_lines": 8, "explore_lines": 8, "run_keypoints": 60,
-         "run_nodes": 12, "run_lines": 16, "n1": 4, "n2": 2, "frame_stride": 2}
+         "run_nodes": 12, "run_lines": 16, "n1": 4, "n2": 2, "frame_stride": 2,
+         "ensemble": 1}
 
 
 def test_config_validates_and_names_the_field() -> None:
@@ -103,21 +104,27 @@ def test_an_ensemble_trains_its_members_in_processes_and_resumes(tmp_path: Path,
     ck = tmp_path / "e.ckpt"
     with pytest.raises(TrainingStopped):
         train(cfg, folders, tmp_path / "e.pt", TrainCallbacks(should_stop=stop), checkpoint=ck)
-    assert not (tmp_path / "e.pt").exists()
+    assert not (tmp_path / "e.pt").exists() and ck.exists()
     seen: list[tuple[int, int]] = []
     logs: list[str] = []
     res = train(cfg, folders, tmp_path / "e.pt",
                 TrainCallbacks(on_progress=lambda s, t: seen.append((s, t)), on_log=logs.append),
                 checkpoint=ck, resume=True)
-    assert seen[-1] == (8, 8)  # both members' steps
+    assert seen[-1] == (4, 4)  # the members' mean step
     assert any(line.startswith("[member 1]") for line in logs)
     assert "member1/train_seconds" in res.metrics
     model = load_model(res.model_path)
     assert len(model.info["members"]) == 2 and model.info["config"]["ensemble"] == 2
     assert [p.name for p in tmp_path.iterdir() if "member" in p.name and p.suffix == ".pt"] == []
-    # the members are the runs of seeds 5 and 6
+    # open dataset objects: the members one after the other in this process; they are the
+    # runs of seeds 5 and 6
+    seen.clear()
+    seq = train(cfg, _data(), tmp_path / "seq.pt",
+                TrainCallbacks(on_progress=lambda s, t: seen.append((s, t))))
+    assert seen[-1] == (4, 4)
     single = train(TrainConfig.from_dict({**cfg.to_dict(), "ensemble": 1, "seed": 6}),
-                   folders, tmp_path / "six.pt")
-    member1 = [p for f in model._fns for p in f.members[1].parameters()]  # type: ignore[union-attr]
+                   _data(), tmp_path / "six.pt")
+    fns = load_model(seq.model_path)._fns
+    member1 = [p for f in fns for p in f.members[1].parameters()]  # type: ignore[union-attr]
     for x, y in zip(member1, _weights(single.model_path), strict=True):
         torch.testing.assert_close(x.detach(), y)
