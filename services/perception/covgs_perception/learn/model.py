@@ -17,7 +17,7 @@ rate; without one, calls are taken as :data:`~covgs_perception.learn.features.MO
 apart. A stamp that goes back, or one more than ``MOTION_MAX_GAP`` after the previous image,
 starts the camera afresh (every feature still), as does :meth:`TaskModel.reset_motion`.
 
-The previous frame's choice is followed as well (``ModelConfig.stick``): the features are
+With ``ModelConfig.stick > 0`` the previous frame's choice is followed too: the features are
 tracked back into the camera's previous image, the ones that were the last choice's nodes
 (within ``stick_radius``) form that instance again, it joins the candidates, and every
 candidate gets ``stick`` logits per role whose part it shares with it. A new instance then
