@@ -721,6 +721,7 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
                 member_metrics.append(train(dataclasses.replace(base, seed=config.seed + i),
                                             datasets, _member_out(out, i), mcb, member_ckpt(i),
                                             resume).metrics)
+                progress(i, config.steps)  # (a member resumed when already done reports none)
             return _merge_members(config, out, member_metrics, cb, t_start)
         with ctx.Manager() as mgr, ProcessPoolExecutor(min(m, config.ensemble_workers),
                                                        mp_context=ctx) as ex:
@@ -751,6 +752,8 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
             if stopped:
                 raise TrainingStopped(f"stopped ({len(stopped)} of {m} members)")
             member_metrics = [f.result() for f in futs]
+            for i in range(m):  # a member resumed when already done reports no progress
+                progress(i, config.steps)
     finally:
         if own_cache is not None:
             own_cache.cleanup()
