@@ -148,7 +148,7 @@ def ensemble(models: list[TaskModel]) -> TaskModel:
 
 
 def _members(fn: TaskFunction) -> list[TaskFunction]:
-    return list(fn._each()) if isinstance(fn, EnsembleFunction) else [fn]
+    return list(fn.member_functions()) if isinstance(fn, EnsembleFunction) else [fn]
 
 
 def feature_tensors(feats: Features

@@ -402,12 +402,12 @@ class EnsembleFunction(TaskFunction):
                           else _MeanLineHead([h for h in heads if h is not None], self.hidden))
         self.encoder = members[0].encoder  # for z_dim
 
-    def _each(self) -> list[TaskFunction]:
+    def member_functions(self) -> list[TaskFunction]:
         return [m for m in self.members if isinstance(m, TaskFunction)]
 
     def node_inputs(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor,
                     motion: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        outs = [m.node_inputs(patches, bits, coords, motion) for m in self._each()]
+        outs = [m.node_inputs(patches, bits, coords, motion) for m in self.member_functions()]
         return (torch.cat([h for h, _ in outs], dim=-1),
                 torch.stack([s for _, s in outs]).mean(0))
 
@@ -417,7 +417,7 @@ class EnsembleFunction(TaskFunction):
             return h0.new_zeros(0), h0.new_zeros(0, self.encoder.z_dim)
         idx = torch.as_tensor(cand.inst)
         bs, zs = [], []
-        for m, h in zip(self._each(), h0.split(self.hidden, dim=-1), strict=True):
+        for m, h in zip(self.member_functions(), h0.split(self.hidden, dim=-1), strict=True):
             z = m.encoder(h[idx], coords[idx])
             bs.append(m.selector(z))
             zs.append(z)
