@@ -3,7 +3,9 @@
 ``covgs bench selection``: PP and LL selection together on one 640x480 image for
 N = 50, 100, 200, 400 keypoints, and the growth exponent ``a`` of ``cost ~ N^a`` (a least
 squares fit of log time on log N). Timed twice: the selection from features on (node
-encoders, pruning, graph encoders), and with the ORB extraction.
+encoders, pruning, graph encoders), and with the ORB extraction. Without ``--model`` the model
+is an untrained one of the default training configuration (its architecture, line pixels and
+ensemble size: what a trained default model costs).
 """
 
 from __future__ import annotations
@@ -21,8 +23,8 @@ import numpy as np
 import torch
 from covgs_shared.task import load_task
 
-from covgs_perception.learn.features import FeatureExtractor
-from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions, load_model
+from covgs_perception.learn.features import FeatureExtractor, Features, line_image
+from covgs_perception.learn.model import TaskModel, build_functions, load_model
 
 
 def clutter_image(width: int = 640, height: int = 480, seed: int = 0) -> np.ndarray:
@@ -45,7 +47,14 @@ def bench_selection(model: TaskModel, image: np.ndarray, ns: list[int], repeats:
                     ) -> dict[str, Any]:
     rows = []
     for n in ns:
-        ext = FeatureExtractor(n, model.cfg.patch_size, fast_threshold=5, oversample=2.0)
+        base = FeatureExtractor(n, model.cfg.patch_size, fast_threshold=5, oversample=2.0)
+
+        def ext(img: np.ndarray, base: FeatureExtractor = base) -> Features:
+            feats = base(img)
+            if model.cfg.line_pixels:
+                feats.line_image = line_image(img)
+            return feats
+
         feats = ext(image)
         model.select_features(feats)  # warm-up
         t0 = time.perf_counter()
@@ -66,7 +75,10 @@ def bench_selection(model: TaskModel, image: np.ndarray, ns: list[int], repeats:
 
 def main(argv: list[str] | None = None, prog: str = "covgs bench selection") -> int:
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    ap.add_argument("--model", help="a model file (default: an untrained model, same cost)")
+    ap.add_argument("--model", help="a model file (default: an untrained model of the default "
+                    "training configuration, same cost)")
+    ap.add_argument("--members", type=int, default=None,
+                    help="ensemble members of the untrained model (default: TrainConfig's)")
     ap.add_argument("--task", default="hammering")
     ap.add_argument("--image", help="an image file to select on (default: synthetic clutter)")
     ap.add_argument("--n", type=int, nargs="+", default=[50, 100, 200, 400])
@@ -79,9 +91,16 @@ def main(argv: list[str] | None = None, prog: str = "covgs bench selection") -> 
     if a.model:
         model = load_model(a.model)
     else:
+        from covgs_perception.learn.train import TrainConfig
+
         task = load_task(a.task)
-        cfg = ModelConfig()
-        model = TaskModel(task, cfg, build_functions(task, cfg))
+        defaults = TrainConfig(task=a.task)
+        cfg = defaults.model_config()
+        members = defaults.ensemble if a.members is None else a.members
+        if members < 1:
+            print(f"{prog}: --members must be >= 1", file=sys.stderr)
+            return 2
+        model = TaskModel(task, cfg, build_functions(task, cfg, members))
     if a.image:
         bgr = cv2.imread(a.image)
         if bgr is None:
