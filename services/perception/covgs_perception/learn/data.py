@@ -13,7 +13,10 @@ physical points, found by tracking. No ground truth enters: only pixels and fram
 Shapes of a :class:`PreparedVideo` with T kept frames and at most n keypoints per frame:
     xy, xy_next, xy_final (T, n, 2) float32; ok_next, ok_final (T, n) bool (still tracked);
     count (T,) int; desc (T, n, 32) uint8;
-    patches (T, n, P, P, 3) uint8; frame (T,) int (index in the video)
+    patches (T, n, P, P, 3) uint8; frame (T,) int (index in the video);
+    line_images (T, H / 2, W / 2, 3) uint8 or None (:func:`~covgs_perception.learn.features.line_image`
+    of each kept frame, with ``PrepConfig.line_images``; cached in a file of its own, so that
+    turning them on reuses the rest of the cache)
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-from covgs_perception.learn.features import FeatureExtractor, track_checked
+from covgs_perception.learn.features import FeatureExtractor, line_image, track_checked
 
 PREP_VERSION = 4
 
@@ -79,6 +82,7 @@ class PrepConfig:
     track_delta: int = 2
     grid: tuple[int, int] | None = None
     fine_grid: bool = False
+    line_images: bool = False  # also the kept frames' line images (not part of the key)
 
     def key(self) -> str:
         g = f"-g{self.grid[0]}x{self.grid[1]}{'f' if self.fine_grid else ''}" if self.grid else ""
@@ -104,6 +108,7 @@ class PreparedVideo:
     ok_next: np.ndarray
     ok_final: np.ndarray
     dt_next: float = 0.1  # seconds from a frame to its xy_next (track_delta frames at the fps)
+    line_images: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -296,11 +301,21 @@ def _video_file(folder: Path, episode: int, camera: str) -> Path:
     return folder / f"ep{episode:04d}_{camera}.npz"
 
 
+def _lines_file(folder: Path, episode: int, camera: str) -> Path:
+    return folder / f"ep{episode:04d}_{camera}.lines.npz"
+
+
+def _files(folder: Path, episode: int, camera: str, cfg: PrepConfig) -> list[Path]:
+    return [_video_file(folder, episode, camera)] + (
+        [_lines_file(folder, episode, camera)] if cfg.line_images else [])
+
+
 def is_prepared(opened: OpenedDataset, episode: int, cfg: PrepConfig,
                 cache_dir: str | Path | None = None) -> bool:
     """Whether every camera's video of ``episode`` is in the cache."""
     folder = _cache_folder(opened, cfg, cache_dir)
-    return all(_video_file(folder, episode, c.name).exists() for c in opened.ds.cameras)
+    return all(f.exists() for c in opened.ds.cameras
+               for f in _files(folder, episode, c.name, cfg))
 
 
 def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
@@ -320,18 +335,23 @@ def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
         if episodes is not None and int(ep.index) not in episodes:
             continue
         files = {cam: _video_file(folder, int(ep.index), cam) for cam in cams}
-        if not all(f.exists() for f in files.values()):
+        lines = {cam: _lines_file(folder, int(ep.index), cam) for cam in cams}
+        todo = [cam for cam in cams if not files[cam].exists()]
+        todo_lines = [cam for cam in cams if cfg.line_images and not lines[cam].exists()]
+        if todo or todo_lines:
             if log:
                 log(f"preparing {opened.name} episode {ep.index} ({ep.length} frames)")
             per_cam: dict[str, list[np.ndarray]] = {cam: [] for cam in cams}
             for fr in opened.ds.frames(int(ep.index)):
                 for cam in cams:
                     per_cam[cam].append(np.asarray(fr.images[cam]))
-            for cam in cams:
+            for cam in todo:
                 arrays: dict[str, Any] = dict(prepare_video(per_cam[cam], cfg, extractor))
-                tmp = files[cam].with_suffix(".tmp.npz")
-                np.savez(tmp, length=len(per_cam[cam]), **arrays)
-                tmp.replace(files[cam])
+                _save(files[cam], length=len(per_cam[cam]), **arrays)
+            for cam in todo_lines:
+                keep = np.load(files[cam])["frame"]
+                _save(lines[cam], line_images=np.stack([line_image(per_cam[cam][int(f)])
+                                                        for f in keep]))
         for cam in cams:
             z = np.load(files[cam])
             videos.append(PreparedVideo(
@@ -339,8 +359,16 @@ def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
                 size=size_of[cam], xy=z["xy"], xy_next=z["xy_next"], xy_final=z["xy_final"],
                 count=z["count"], desc=z["desc"], patches=z["patches"], frame=z["frame"],
                 length=int(z["length"]), ok_next=z["ok_next"], ok_final=z["ok_final"],
-                dt_next=cfg.track_delta / float(opened.ds.fps)))
+                dt_next=cfg.track_delta / float(opened.ds.fps),
+                line_images=np.load(lines[cam])["line_images"] if cfg.line_images else None))
     return videos
+
+
+def _save(path: Path, **arrays: Any) -> None:
+    """Written whole or not at all: a crash mid-write leaves no file the cache would trust."""
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
 
 
 def dataset_fingerprint(hashes: list[str], cfg: PrepConfig) -> str:

@@ -9,6 +9,7 @@ Shapes:
     desc    (N, 32) uint8, the ORB descriptor bytes (256 bits)
     patches (N, P, P, 3) uint8 RGB, centred on the keypoint (border pixels replicated)
     motion  (N,) float32, :func:`motion_feature` of each keypoint (0 without a previous image)
+    line_image (H / 2, W / 2, 3) uint8, :func:`line_image` (for scorers that read along lines)
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ class Features:
     size: tuple[int, int]
     motion: np.ndarray | None = None
     xy_before: np.ndarray | None = None  # (N, 2) in the camera's previous image, NaN if lost
+    line_image: np.ndarray | None = None  # the image at half resolution (line_image())
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
@@ -40,7 +42,8 @@ class Features:
     def subset(self, idx: np.ndarray) -> Features:
         m = None if self.motion is None else self.motion[idx]
         b = None if self.xy_before is None else self.xy_before[idx]
-        return Features(self.xy[idx], self.desc[idx], self.patches[idx], self.size, m, b)
+        return Features(self.xy[idx], self.desc[idx], self.patches[idx], self.size, m, b,
+                        self.line_image)
 
     def motion_or_zero(self) -> np.ndarray:
         return np.zeros(len(self), np.float32) if self.motion is None else self.motion
@@ -153,6 +156,15 @@ def extract_patches(image: np.ndarray, xy: np.ndarray, size: int) -> np.ndarray:
     rows = (cv[:, None] + half + off[None, :])[:, :, None]
     cols = (cu[:, None] + half + off[None, :])[:, None, :]
     return np.ascontiguousarray(pad[rows, cols])
+
+
+def line_image(image_rgb: np.ndarray) -> np.ndarray:
+    """The image the line scorer samples along lines: half the resolution (area-averaged),
+    which is plenty for colours along a line of 12 px or more, and a quarter of the memory
+    when a training frame keeps one. (H, W, 3) uint8 -> (H // 2, W // 2, 3) uint8."""
+    h, w = image_rgb.shape[:2]
+    return cv2.resize(np.ascontiguousarray(image_rgb), (max(1, w // 2), max(1, h // 2)),
+                      interpolation=cv2.INTER_AREA)
 
 
 def desc_bits(desc: np.ndarray) -> np.ndarray:

@@ -22,7 +22,10 @@ tracked back into the camera's previous image, the ones that were the last choic
 (within ``stick_radius``) form that instance again, it joins the candidates, and every
 candidate gets ``stick`` logits per role whose part it shares with it. A new instance then
 wins only when it scores that much better: the selection stops flipping between near-ties
-(ConAcc), while a choice that cannot be followed (lost, occluded) is made afresh.
+(ConAcc), while a choice that cannot be followed (lost, occluded) is made afresh. The tool's
+part holds only once it has moved ``stick_moved`` pixels since it was chosen: a choice made
+while the arm stands still (a trial's first frames) rests on appearance alone, and holding it
+kept a still background feature as "the tool" when the arm then moved.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from covgs_perception.learn.features import (
     FeatureExtractor,
     Features,
     desc_bits,
+    line_image,
     motion_feature,
     positions_before,
 )
@@ -73,17 +77,31 @@ class ModelConfig:
     grid: tuple[int, int] | None = None  # ORB quota per tile (columns, rows); None: global
     fine_grid: bool = False  # and one corner per tile of the grid halved (FeatureExtractor)
     use_motion: bool = False  # a node input: how fast the feature moves (needs image history)
+    line_pixels: bool = False  # the line scorer reads the image along each line (nn.LineScorer)
     # run time: the previous frame's choice, followed into this frame, gets this many logits
     # per role (tool part, target part) on top of its score; 0 selects every frame afresh.
-    # Off by default: 2 raised ConAcc on the validation videos, but it failed the end-to-end
-    # trial, where the first choice is made while nothing moves yet and then held
+    # Off by default: 2 raised ConAcc on the validation videos, but with it the end-to-end
+    # lockstep trial's error did not fall (tests/e2e; not understood yet)
     stick: float = 0.0
     stick_radius: float = 6.0  # px in a 640 x 480 view: "the same feature as before"
+    stick_moved: float = 3.0  # px in a 640 x 480 view the tool's part must have moved from
+    # where it was chosen before it holds (the target's holds at once: it does not move)
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_lines", "min_line_length", "stick",
-            "stick_radius")
+            "stick_radius", "stick_moved")
+
+
+@dataclass
+class _Pick:
+    """The last choice of one constraint on one camera: where its nodes are (k, 2) pixels,
+    where they were when it was chosen (k, 2) and the farthest each has been from there (k,).
+    (The net distance, not the path: a still feature's jitter does not add up to motion.)"""
+
+    xy: np.ndarray
+    origin: np.ndarray
+    moved: np.ndarray
 
 
 @dataclass
@@ -118,7 +136,7 @@ def build_functions(task: TaskSpec, cfg: ModelConfig, members: int = 1) -> torch
     """One task function per constraint (an :class:`EnsembleFunction` of ``members``)."""
     def one(kind: str) -> TaskFunction:
         return TaskFunction(kind, cfg.hidden, cfg.z_dim, cfg.mp_steps, cfg.use_desc,
-                            cfg.use_coords, cfg.use_motion)
+                            cfg.use_coords, cfg.use_motion, cfg.line_pixels)
 
     if members < 1:
         raise ValueError("members must be >= 1")
@@ -151,6 +169,12 @@ def _members(fn: TaskFunction) -> list[TaskFunction]:
     return list(fn.member_functions()) if isinstance(fn, EnsembleFunction) else [fn]
 
 
+def line_image_tensor(small: np.ndarray) -> torch.Tensor:
+    """A :func:`~covgs_perception.learn.features.line_image` as the network reads it:
+    (h, w, 3) uint8 -> (3, h, w) float32 in [-0.5, 0.5] (the patches' scaling)."""
+    return torch.from_numpy(np.ascontiguousarray(small)).permute(2, 0, 1).float() / 255.0 - 0.5
+
+
 def feature_tensors(feats: Features
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     return (torch.from_numpy(feats.patches), torch.from_numpy(desc_bits(feats.desc)),
@@ -173,7 +197,7 @@ class TaskModel:
         self.sizes = PruneSizes(nodes=cfg.run_nodes, lines=cfg.run_lines,
                                 min_line_length=cfg.min_line_length)
         self._previous: dict[str, tuple[float | None, np.ndarray]] = {}
-        self._picks: dict[str, list[np.ndarray | None]] = {}  # camera -> last choice per constraint
+        self._picks: dict[str, list[_Pick | None]] = {}  # camera -> last choice per constraint
 
     def _new_extractor(self) -> FeatureExtractor:
         cfg = self.cfg
@@ -192,6 +216,8 @@ class TaskModel:
         if camera not in self._extractors:  # one each: the cameras run in parallel threads
             self._extractors[camera] = self._new_extractor()
         feats = self._extractors[camera](image)
+        if self.cfg.line_pixels:
+            feats.line_image = line_image(np.asarray(image))
         if not self.keeps_history:
             return feats
         gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
@@ -216,27 +242,34 @@ class TaskModel:
         self._picks.clear()
 
     def _followed(self, feats: Features, camera: str, index: int, kind: str
-                  ) -> np.ndarray | None:
+                  ) -> tuple[np.ndarray, _Pick] | None:
         """The previous choice of constraint ``index`` on ``camera`` in this image: for each of
         its nodes the feature whose position before lies nearest to it, within
-        ``stick_radius``; None when a node has none (the choice is lost), or when there is
-        no previous choice. -> (k,) feature indices, a line's endpoints in index order."""
+        ``stick_radius``, and the follow-up :class:`_Pick` (in the same node order); None
+        when a node has none (the choice is lost), or when there is no previous choice.
+        -> (k,) feature indices (a line's endpoints in index order), its pick."""
         picks = self._picks.get(camera)
         pick = None if picks is None else picks[index]
         if self.cfg.stick <= 0 or pick is None or feats.xy_before is None or not len(feats):
             return None
         before = np.where(np.isfinite(feats.xy_before), feats.xy_before, np.inf)
-        d = np.linalg.norm(before[None, :, :] - pick[:, None, :], axis=-1)  # (k, N)
+        d = np.linalg.norm(before[None, :, :] - pick.xy[:, None, :], axis=-1)  # (k, N)
         nearest = d.argmin(axis=1)
-        radius = self.cfg.stick_radius * float(np.hypot(*feats.size)) / 800.0
+        radius = self.cfg.stick_radius * _px_scale(feats)
         if (d[np.arange(len(nearest)), nearest] > radius).any() \
                 or len(set(nearest.tolist())) < len(nearest):
             return None
+        xy = feats.xy[nearest].astype(np.float32)
+        moved = np.maximum(pick.moved, np.linalg.norm(xy - pick.origin, axis=-1))
+        now = _Pick(xy, pick.origin.copy(), moved.astype(np.float32))
         inst = nearest.astype(np.int64)
         for g in graphs.structure(kind).groups:
-            if len(g) == 2:
-                inst[list(g)] = np.sort(inst[list(g)])
-        return inst
+            if len(g) == 2:  # a line's endpoints in index order, its pick's nodes with them
+                idx = np.asarray(g)[np.argsort(inst[list(g)], kind="stable")]
+                inst[list(g)] = inst[idx]
+                for a in (now.xy, now.origin, now.moved):
+                    a[list(g)] = a[idx]
+        return inst, now
 
     @torch.inference_mode()
     def select_features(self, feats: Features, camera: str = "", top_p: int = 1,
@@ -244,17 +277,25 @@ class TaskModel:
                         ) -> list[Selection]:
         """Selection on already extracted features: one :class:`Selection` per constraint."""
         patches, bits, coords, motion = feature_tensors(feats)
+        image = None
+        if self.cfg.line_pixels:
+            if feats.line_image is None:
+                raise ValueError("this model's line scorer reads the image: use features() "
+                                 "(or set Features.line_image)")
+            image = line_image_tensor(feats.line_image)
         out: list[Selection] = []
-        picks: list[np.ndarray | None] = []
+        picks: list[_Pick | None] = []
         for ci, (c, fn) in enumerate(zip(self.task.constraints, self._fns, strict=True)):
             h0, ns = fn.node_inputs(patches, bits, coords, motion)
+            followed = self._followed(feats, camera, ci, c.kind)
+            follow = None if followed is None else followed[0]
             if exhaustive:
-                cand = fn.exhaustive(h0, coords, ns, feats.xy, self.cfg.min_line_length)
+                cand = fn.exhaustive(h0, coords, ns, feats.xy, self.cfg.min_line_length, image)
+                if follow is not None:
+                    cand = fn.with_instances(h0, coords, ns, cand, follow[None], image)
             else:
-                cand = fn.candidates(h0, coords, ns, feats.xy, sizes or self.sizes)
-            follow = self._followed(feats, camera, ci, c.kind)
-            if follow is not None:
-                cand = fn.with_instances(h0, coords, ns, cand, follow[None])
+                cand = fn.candidates(h0, coords, ns, feats.xy, sizes or self.sizes, keep=follow,
+                                     image=image)
             b, z = fn.score(h0, coords, cand)
             if len(b) == 0:
                 k, d = fn.struct.n_nodes, self.cfg.z_dim
@@ -263,16 +304,22 @@ class TaskModel:
                                      np.zeros((0, c.dim)), 0))
                 picks.append(None)
                 continue
-            if follow is not None:
-                b = b + self.cfg.stick * torch.from_numpy(
-                    _shared_parts(cand.inst, follow, fn.struct.groups).astype(np.float32))
+            groups = fn.struct.groups
+            if followed is not None:
+                assert follow is not None
+                shared = _shared_roles(cand.inst, follow, groups).astype(np.float32)
+                # the tool's part (role 0) holds only once it has been seen to move
+                if followed[1].moved[list(groups[0])].max() \
+                        < self.cfg.stick_moved * _px_scale(feats):
+                    shared[:, 0] = 0.0
+                b = b + self.cfg.stick * torch.from_numpy(shared.sum(axis=1))
             p = torch.softmax(b, dim=0)
             top = torch.topk(p, min(top_p, len(p))).indices.numpy()
             inst = cand.inst[top]
             px = graphs.orient_lines(feats.xy[inst], c.kind)
             out.append(Selection(c, camera, inst, px, p[top].numpy().astype(np.float64),
                                  z[top].numpy(), c.error(px), len(b)))
-            picks.append(feats.xy[inst[0]].astype(np.float32))
+            picks.append(_next_pick(feats.xy[inst[0]], inst[0], followed, groups))
         if self.keeps_history:
             self._picks[camera] = picks
         return out
@@ -313,12 +360,31 @@ class TaskModel:
         return path
 
 
-def _shared_parts(inst: np.ndarray, follow: np.ndarray, groups: tuple[tuple[int, ...], ...]
+def _shared_roles(inst: np.ndarray, follow: np.ndarray, groups: tuple[tuple[int, ...], ...]
                   ) -> np.ndarray:
-    """How many roles' parts (tool, target) each instance (K, k) shares with ``follow`` (k,).
-    -> (K,) int."""
-    return sum(((inst[:, list(g)] == follow[list(g)]).all(axis=1) for g in groups),
-               np.zeros(len(inst), np.int64))
+    """Which roles' parts (tool, target) each instance (K, k) shares with ``follow`` (k,).
+    -> (K, roles) bool."""
+    return np.stack([(inst[:, list(g)] == follow[list(g)]).all(axis=1) for g in groups], axis=1)
+
+
+def _next_pick(xy: np.ndarray, inst: np.ndarray, followed: tuple[np.ndarray, _Pick] | None,
+               groups: tuple[tuple[int, ...], ...]) -> _Pick:
+    """The pick of the chosen instance ``inst`` (k,) at ``xy`` (k, 2): a role's part that is
+    the followed one keeps its origin and motion, a new part starts from here."""
+    xy = np.asarray(xy, np.float32)
+    pick = _Pick(xy, xy.copy(), np.zeros(len(xy), np.float32))
+    if followed is not None:
+        follow, before = followed
+        for g in groups:
+            if (inst[list(g)] == follow[list(g)]).all():
+                pick.origin[list(g)] = before.origin[list(g)]
+                pick.moved[list(g)] = before.moved[list(g)]
+    return pick
+
+
+def _px_scale(feats: Features) -> float:
+    """Pixels of this image per pixel of a 640 x 480 view of the scene."""
+    return float(np.hypot(*feats.size)) / 800.0
 
 
 def new_info(extra: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -180,32 +180,84 @@ class Selector(nn.Module):
         return self.mlp(z).squeeze(-1)
 
 
+#: the line image's samples: positions along a line, and the offsets across it (line pixels)
+STRIP_SAMPLES = 8
+STRIP_OFFSET = 1.5  # line-image pixels (3 px of a 640 x 480 view) to each side of the line
+
+
+def sample_strips(image: torch.Tensor, coords: torch.Tensor, lines: torch.Tensor,
+                  samples: int = STRIP_SAMPLES, offset: float = STRIP_OFFSET) -> torch.Tensor:
+    """The image along each line and beside it, bilinearly sampled.
+
+    Sample ``s`` of line (a, b) lies at ``y_a + (s + 1/2) / S (y_b - y_a)``, and beside it at
+    ``offset`` pixels along the normal ``n = (-dy_v, dy_u) / |dy|`` (0: one side, 2: the other).
+    Listing the line as (b, a) reverses the samples and swaps the sides.
+
+    Convention: ``coords`` normalised to [-1, 1] over the full image, -1 and 1 the centres of
+    the line image's first and last pixels (``align_corners=True``).
+
+    Shapes:
+        image (3, H, W) float, coords (N, 2), lines (L, 2) -> (L, S, 3 sides, 3 channels)
+    """
+    h, w = image.shape[1:]
+    half = coords.new_tensor([(w - 1) / 2.0, (h - 1) / 2.0])
+    pa = (coords[lines[:, 0]] + 1.0) * half  # (L, 2) line-image pixels
+    pb = (coords[lines[:, 1]] + 1.0) * half
+    d = pb - pa
+    normal = torch.stack([-d[:, 1], d[:, 0]], dim=-1) / d.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    t = (torch.arange(samples, dtype=coords.dtype) + 0.5) / samples
+    centres = pa[:, None] + t[None, :, None] * d[:, None]  # (L, S, 2)
+    sides = coords.new_tensor([-offset, 0.0, offset])
+    pts = centres[:, :, None] + sides[None, None, :, None] * normal[:, None, None]  # (L,S,3,2)
+    grid = (pts / half - 1.0).reshape(1, len(lines), samples * 3, 2)
+    out = nn.functional.grid_sample(image[None], grid, mode="bilinear", padding_mode="border",
+                                    align_corners=True)  # (1, 3, L, S * 3)
+    return out[0].permute(1, 2, 0).reshape(len(lines), samples, 3, 3)
+
+
 class LineScorer(nn.Module):
     """Score of a line primitive {a, b} in each role, symmetric in a and b.
 
     .. math::
         s^r_{ab} = s^r_a + s^r_b + \\mathrm{MLP}_r([h_a + h_b; h_a \\odot h_b; |dy|;
-        \\cos 2\\theta; \\sin 2\\theta])
+        \\cos 2\\theta; \\sin 2\\theta; \\,p_{ab}])
 
     (the doubled angle of the direction ``dy`` is the same for both listings of the line).
+    With ``line_pixels``, ``p_ab`` is what lies along the line: per sample of
+    :func:`sample_strips` the colour on the line ``c``, the contrast across it ``|l - r|``
+    and ``(l + r) / 2 - c``, encoded by a small MLP and pooled by mean and max over the
+    samples, with the colour's spread along the line. Every term is unchanged by listing the
+    line the other way round. (The endpoints' patches alone cannot tell a line along the
+    hammer's head from one across it into the background: both start on the same corners.)
 
     Shapes:
-        h0 (N, H), coords (N, 2), node_scores (N, 2), lines (L, 2) -> (L, 2)
+        h0 (N, H), coords (N, 2), node_scores (N, 2), lines (L, 2), image (3, H', W') or None
+        -> (L, 2)
     """
 
-    def __init__(self, hidden: int) -> None:
+    def __init__(self, hidden: int, line_pixels: bool = False) -> None:
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(2 * hidden + 3, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, 2))
+        self.strip = (nn.Sequential(nn.Linear(9, 16), nn.ReLU(), nn.Linear(16, 16), nn.ReLU())
+                      if line_pixels else None)
+        width = 2 * hidden + 3 + (2 * 16 + 3 if line_pixels else 0)
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(), nn.Linear(hidden, 2))
 
     def forward(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
-                lines: torch.Tensor) -> torch.Tensor:
+                lines: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
         ha, hb = h0[lines[:, 0]], h0[lines[:, 1]]
         d = coords[lines[:, 1]] - coords[lines[:, 0]]
         length = d.norm(dim=-1, keepdim=True)
         ang = torch.atan2(d[:, 1:], d[:, :1])
-        geo = torch.cat([length, torch.cos(2 * ang), torch.sin(2 * ang)], dim=-1)
-        pair = self.mlp(torch.cat([ha + hb, ha * hb, geo], dim=-1))
+        parts = [ha + hb, ha * hb, length, torch.cos(2 * ang), torch.sin(2 * ang)]
+        if self.strip is not None:
+            if image is None:
+                raise ValueError("this line scorer reads the line image (line_pixels): pass "
+                                 "the frame's image")
+            st = sample_strips(image, coords, lines)
+            left, on, right = st[:, :, 0], st[:, :, 1], st[:, :, 2]
+            f = self.strip(torch.cat([on, (left - right).abs(), (left + right) / 2 - on], -1))
+            parts += [f.mean(dim=1), f.amax(dim=1), on.std(dim=1, correction=0)]
+        pair = self.mlp(torch.cat(parts, dim=-1))
         return node_scores[lines[:, 0]] + node_scores[lines[:, 1]] + pair
 
 
@@ -242,14 +294,16 @@ class TaskFunction(nn.Module):
     """
 
     def __init__(self, kind: str, hidden: int = 32, z_dim: int = 16, steps: int = 2,
-                 use_desc: bool = True, use_coords: bool = True, use_motion: bool = False) -> None:
+                 use_desc: bool = True, use_coords: bool = True, use_motion: bool = False,
+                 line_pixels: bool = False) -> None:
         super().__init__()
         self.kind = kind
         self.struct = graphs.structure(kind)
         self.nodes = NodeEncoder(hidden, use_desc, use_coords, use_motion)
         self.node_head = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 2))
         has_lines = any(len(g) == 2 for g in self.struct.groups)
-        self.line_head: nn.Module | None = LineScorer(hidden) if has_lines else None
+        self.line_head: nn.Module | None = (LineScorer(hidden, line_pixels) if has_lines
+                                                  else None)
         self.encoder = GraphEncoder(self.struct, hidden, z_dim, steps)
         self.selector = Selector(z_dim, hidden)
 
@@ -260,10 +314,13 @@ class TaskFunction(nn.Module):
         return h0, self.node_head(h0)
 
     def candidates(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
-                   xy: np.ndarray, sizes: PruneSizes, rng: np.random.Generator | None = None
+                   xy: np.ndarray, sizes: PruneSizes, rng: np.random.Generator | None = None,
+                   keep: np.ndarray | None = None, image: torch.Tensor | None = None
                    ) -> Candidates:
         """Pruned instances: the top nodes of each role, then the top lines among them.
 
+        ``keep`` (k,), an instance whose parts join their roles' pools whatever they score
+        (the followed choice: its target then pairs with every tool part, and the other way).
         With ``sizes.nodes >= N`` and ``sizes.lines`` at least the number of lines this equals
         the exhaustive enumeration (same instances, same order of roles).
         """
@@ -271,39 +328,47 @@ class TaskFunction(nn.Module):
         s = node_scores.detach().cpu().numpy()
         per_role: list[tuple[np.ndarray, torch.Tensor]] = []
         for r, g in enumerate(self.struct.groups):
+            own = None if keep is None else np.sort(np.asarray(keep)[list(g)]).astype(np.int64)
             top = _top(s[:, r], sizes.nodes)
             if rng is not None and sizes.explore_nodes > 0:
                 top = np.union1d(top, rng.choice(n, min(n, sizes.explore_nodes), replace=False))
+            if own is not None:
+                top = np.union1d(top, own)
             if len(g) == 1:
                 per_role.append((np.sort(top)[:, None], node_scores[np.sort(top), r]))
                 continue
             assert self.line_head is not None
             lines = graphs.lines_among(top, xy, sizes.min_line_length)
+            if own is not None and not (lines == own).all(axis=1).any():
+                lines = np.concatenate([lines.reshape(-1, 2), own[None]])  # shorter now
             if len(lines) == 0:
                 per_role.append((lines, node_scores.new_zeros(0)))
                 continue
-            ls = self.line_head(h0, coords, node_scores, torch.as_tensor(lines))[:, r]
-            keep = _top(ls.detach().cpu().numpy(), sizes.lines)
+            ls = self.line_head(h0, coords, node_scores, torch.as_tensor(lines), image)[:, r]
+            chosen = _top(ls.detach().cpu().numpy(), sizes.lines)
             if rng is not None and sizes.explore_lines > 0:
-                keep = np.union1d(keep, rng.choice(len(lines), min(len(lines),
-                                                                   sizes.explore_lines),
-                                                   replace=False))
-            keep = np.sort(keep)
-            per_role.append((lines[keep], ls[keep]))
+                chosen = np.union1d(chosen, rng.choice(len(lines), min(len(lines),
+                                                                       sizes.explore_lines),
+                                                       replace=False))
+            if own is not None:
+                chosen = np.union1d(chosen, np.nonzero((lines == own).all(axis=1))[0])
+            chosen = np.sort(chosen)
+            per_role.append((lines[chosen], ls[chosen]))
         (pa, sa), (pb, sb) = per_role
         inst, pair = combine_parts(pa, pb)
         part = sa[torch.as_tensor(pair[:, 0])] + sb[torch.as_tensor(pair[:, 1])]
         return Candidates(inst, part)
 
     def exhaustive(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
-                   xy: np.ndarray, min_line_length: float) -> Candidates:
+                   xy: np.ndarray, min_line_length: float, image: torch.Tensor | None = None
+                   ) -> Candidates:
         """Every instance of the frame (N^2, N^3 or N^4 of them), scored part by part without
         any pruning: the reference the pruned path is tested against (small N only)."""
         inst = graphs.exhaustive_instances(self.kind, h0.shape[0], xy, min_line_length)
-        return Candidates(inst, self.part_scores(h0, coords, node_scores, inst))
+        return Candidates(inst, self.part_scores(h0, coords, node_scores, inst, image))
 
     def part_scores(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
-                    inst: np.ndarray) -> torch.Tensor:
+                    inst: np.ndarray, image: torch.Tensor | None = None) -> torch.Tensor:
         """The sum of the part scores of given instances (K, k) -> (K,)."""
         part = node_scores.new_zeros(len(inst))
         for r, g in enumerate(self.struct.groups):
@@ -312,11 +377,13 @@ class TaskFunction(nn.Module):
             else:
                 assert self.line_head is not None
                 lines = np.sort(inst[:, list(g)], axis=1)
-                part = part + self.line_head(h0, coords, node_scores, torch.as_tensor(lines))[:, r]
+                part = part + self.line_head(h0, coords, node_scores, torch.as_tensor(lines),
+                                             image)[:, r]
         return part
 
     def with_instances(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
-                       cand: Candidates, extra: np.ndarray) -> Candidates:
+                       cand: Candidates, extra: np.ndarray, image: torch.Tensor | None = None
+                       ) -> Candidates:
         """The candidates plus those of ``extra`` (K, k) they do not hold yet, part-scored.
         (A line's endpoints in index order, as the pruning lists them.)"""
         if not len(extra):
@@ -327,7 +394,7 @@ class TaskFunction(nn.Module):
         if not len(new):
             return cand
         return Candidates(np.concatenate([cand.inst, extra[new]]), torch.cat(
-            [cand.part, self.part_scores(h0, coords, node_scores, extra[new])]))
+            [cand.part, self.part_scores(h0, coords, node_scores, extra[new], image)]))
 
     def score(self, h0: torch.Tensor, coords: torch.Tensor, cand: Candidates
               ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -367,9 +434,9 @@ class _MeanLineHead(nn.Module):
         self.hidden = hidden
 
     def forward(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
-                lines: torch.Tensor) -> torch.Tensor:
+                lines: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
         hs = h0.split(self.hidden, dim=-1)
-        return torch.stack([head(h, coords, node_scores, lines)
+        return torch.stack([head(h, coords, node_scores, lines, image)
                             for head, h in zip(self.heads, hs, strict=True)]).mean(0)
 
 

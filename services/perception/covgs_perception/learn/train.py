@@ -41,6 +41,7 @@ from covgs_perception.learn.model import (
     TaskModel,
     build_functions,
     ensemble,
+    line_image_tensor,
     load_model,
     new_info,
 )
@@ -137,6 +138,8 @@ class TrainConfig:
     # an ORB keypoint quota per image tile (None: the strongest corners of the whole image)
     use_motion: bool = True  # a node input: how fast the feature moves (demonstrations: the
     # flow to t + track_delta; at run time: back to the camera's previous image)
+    line_pixels: bool = False  # the line scorer also reads the image along each line
+    # (nn.LineScorer; the demonstrations' kept frames then keep a half-size copy each)
     orb_fine: bool = True  # and the best corner of each half-size tile (FeatureExtractor.fine):
     # a nail-axis line then exists among the features of 96-100% of robot frames, 24-52% without
     checkpoint_every: int = 100
@@ -210,11 +213,12 @@ class TrainConfig:
             run_keypoints=self.run_keypoints, run_nodes=self.run_nodes, run_lines=self.run_lines,
             min_line_length=self.min_line_length,
             grid=self.grid_for(self.run_keypoints), fine_grid=self.orb_fine,
-            use_motion=self.use_motion)
+            use_motion=self.use_motion, line_pixels=self.line_pixels)
 
     def prep_config(self) -> data.PrepConfig:
         return data.PrepConfig(self.max_keypoints, self.patch_size, self.frame_stride,
-                               self.track_delta, self.grid_for(self.max_keypoints), self.orb_fine)
+                               self.track_delta, self.grid_for(self.max_keypoints), self.orb_fine,
+                               line_images=self.line_pixels)
 
     def grid_for(self, n: int) -> tuple[int, int] | None:
         """``orb_grid`` coarsened so that every tile keeps at least ``GRID_QUOTA`` of ``n``
@@ -289,6 +293,7 @@ def _frame_inputs(v: data.PreparedVideo, t: int, keep: np.ndarray | None = None
         "xy_next": v.xy_next[t, idx].astype(np.float64), "ok_next": v.ok_next[t, idx],
         "xy_final": v.xy_final[t, idx].astype(np.float64), "ok_final": v.ok_final[t, idx],
         "size": v.size,
+        "image": None if v.line_images is None else line_image_tensor(v.line_images[t]),
     }
 
 
@@ -401,7 +406,7 @@ def _is_positive(inst: np.ndarray, struct: Any, parts: list[np.ndarray]) -> np.n
 
 def _with_positives(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
                     cand: Candidates, parts: list[np.ndarray], k: int,
-                    rng: np.random.Generator) -> Candidates:
+                    rng: np.random.Generator, image: torch.Tensor | None = None) -> Candidates:
     """The candidates plus instances built from up to ``k`` positive parts per role (a role
     without positives contributes its candidates' parts), so the cross-entropy always has the
     demonstration's answer to put mass on, even while the pruning still misses it."""
@@ -421,11 +426,12 @@ def _with_positives(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns
         extra, _ = combine_parts(role_parts[0], role_parts[1])
     else:
         extra, _ = graphs.line_pairs(role_parts[0], role_parts[1])
-    return fn.with_instances(h0, coords, ns, cand, extra)
+    return fn.with_instances(h0, coords, ns, cand, extra, image)
 
 
 def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
-                 xy: np.ndarray, cand: Candidates, parts: list[np.ndarray]) -> list[torch.Tensor]:
+                 xy: np.ndarray, cand: Candidates, parts: list[np.ndarray],
+                 image: torch.Tensor | None = None) -> list[torch.Tensor]:
     """The node scorer over every feature of the frame, and the line scorer over the frame's
     candidate and positive lines, each towards the demonstration's parts."""
     losses = []
@@ -441,7 +447,7 @@ def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: t
             assert fn.line_head is not None
             lines = np.unique(np.concatenate([np.sort(cand.inst[:, list(g)], axis=1), pos]),
                               axis=0)
-            ls = fn.line_head(h0, coords, ns, torch.as_tensor(lines))[:, r]
+            ls = fn.line_head(h0, coords, ns, torch.as_tensor(lines), image)[:, r]
             ce = _multi_positive_ce(ls, (lines[:, None, :] == pos[None]).all(-1).any(-1))
             if ce is not None:
                 losses.append(ce)
@@ -454,13 +460,13 @@ def _run_frame(fn: TaskFunction, spec: ConstraintSpec, fr: dict[str, Any], sizes
                labels: mining.FrameLabels | None = None, pos_per_role: int = 8
                ) -> dict[str, Any] | None:
     h0, ns = fn.node_inputs(fr["patches"], fr["bits"], fr["coords"], fr["motion"])
-    cand = fn.candidates(h0, fr["coords"], ns, fr["xy"], sizes, rng)
+    cand = fn.candidates(h0, fr["coords"], ns, fr["xy"], sizes, rng, image=fr["image"])
     if labels is not None:
         return _agreement_frame(fn, fr, h0, ns, cand, labels, rng, pos_per_role)
     if with_signals and mine > 0:
         extra = mine_instances(spec, fn.struct, fr, mine, rng, w, goal_margin,
                                sizes.min_line_length)
-        cand = fn.with_instances(h0, fr["coords"], ns, cand, extra)
+        cand = fn.with_instances(h0, fr["coords"], ns, cand, extra, fr["image"])
     if len(cand.inst) < 2:
         return None
     b, z = fn.score(h0, fr["coords"], cand)
@@ -485,7 +491,7 @@ def _agreement_frame(fn: TaskFunction, fr: dict[str, Any], h0: torch.Tensor, ns:
     parts = _role_parts(fn.struct, labels)
     if not any(len(p) for p in parts):
         return None
-    cand = _with_positives(fn, h0, fr["coords"], ns, cand, parts, k, rng)
+    cand = _with_positives(fn, h0, fr["coords"], ns, cand, parts, k, rng, fr["image"])
     if len(cand.inst) < 2:
         return None
     b, z = fn.score(h0, fr["coords"], cand)
@@ -494,7 +500,7 @@ def _agreement_frame(fn: TaskFunction, fr: dict[str, Any], h0: torch.Tensor, ns:
     part = _multi_positive_ce(cand.part, positive)
     if full is None or part is None:
         return None
-    node = _part_losses(fn, h0, fr["coords"], ns, fr["xy"], cand, parts)
+    node = _part_losses(fn, h0, fr["coords"], ns, fr["xy"], cand, parts, fr["image"])
     top = int(torch.argmax(b))
     return {"b": b, "z": z, "zbar": objectives.expected_embedding(b, z),
             "full": {"total": full}, "part": {"total": part},

@@ -95,6 +95,38 @@ def test_a_strong_stick_keeps_the_previous_choice_as_the_scene_moves() -> None:
         np.testing.assert_allclose(a, b)
 
 
+def _parts(pixels: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(tool part, target part) of each block's pixels: PP (2, 2), LL (4, 2)."""
+    return [(p[: len(p) // 2], p[len(p) // 2:]) for p in pixels]
+
+
+def test_the_tools_choice_holds_only_once_it_has_moved() -> None:
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+    moved = np.ascontiguousarray(np.roll(img, 4, axis=1))
+    at_once = _model(False, stick=1e3)
+    at_once.cfg.stick_moved = 0.0
+    waits = _model(False, stick=1e3)
+    first = _pixels(waits, img, 1.0)
+    assert all(np.allclose(a, b) for a, b in zip(first, _pixels(at_once, img, 1.0), strict=True))
+    for m in (at_once, waits):  # other scores: the selectors' and node scorers' flipped
+        _flip_selectors(m)
+        with torch.no_grad():
+            for fn in m._fns:
+                fn.node_head[-1].weight.neg_()
+                fn.node_head[-1].bias.neg_()
+    # a still frame: the target part holds either way, the tool part only without the wait
+    still_held, still = _pixels(at_once, img, 1.1), _pixels(waits, img, 1.1)
+    for a, b in zip(still_held, first, strict=True):
+        np.testing.assert_allclose(a, b)
+    for (_, target), (_, target0) in zip(_parts(still), _parts(first), strict=True):
+        np.testing.assert_allclose(target, target0)
+    assert any(not np.allclose(t, t0) for (t, _), (t0, _) in zip(_parts(still), _parts(first),
+                                                                  strict=True))
+    # the new tool part, once it has moved 4 px (more than stick_moved), holds
+    for a, b in zip(_pixels(waits, moved, 1.2), still, strict=True):
+        np.testing.assert_allclose(a, b + [4.0, 0.0], atol=3.0)
+
+
 def test_a_choice_that_cannot_be_followed_is_made_afresh() -> None:
     img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
     other = np.ascontiguousarray(np.flipud(img))  # no feature of the first choice is near

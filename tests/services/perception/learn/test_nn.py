@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
-from covgs_perception.learn.nn import PruneSizes, TaskFunction
+from covgs_perception.learn.nn import STRIP_SAMPLES, PruneSizes, TaskFunction, sample_strips
 
 
 def _inputs(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray]:
@@ -98,3 +99,66 @@ def test_motion_is_a_node_input_only_when_asked_for() -> None:
     without = TaskFunction("point_to_point")
     torch.testing.assert_close(without.node_inputs(patches, bits, coords, still)[0],
                                without.node_inputs(patches, bits, coords, fast)[0])
+
+
+def test_a_kept_instances_parts_pair_with_every_part_of_the_other_role() -> None:
+    torch.manual_seed(0)
+    fn = TaskFunction("line_to_line").eval()
+    patches, bits, coords, xy = _inputs(40, seed=4)
+    sizes = PruneSizes(nodes=6, lines=5, min_line_length=10.0)
+    with torch.no_grad():
+        h0, ns = fn.node_inputs(patches, bits, coords)
+        plain = fn.candidates(h0, coords, ns, xy, sizes)
+        worst = np.argsort(ns[:, 0].numpy())[:2]  # the tool line no prune would keep
+        target = plain.inst[0, 2:]
+        keep = np.concatenate([np.sort(worst), target])
+        kept = fn.candidates(h0, coords, ns, xy, sizes, keep=keep)
+        exact = fn.part_scores(h0, coords, ns, kept.inst)
+    tools = {tuple(r) for r in kept.inst[:, :2].tolist()}
+    assert tuple(np.sort(worst).tolist()) not in {tuple(r) for r in plain.inst[:, :2].tolist()}
+    # the kept tool line pairs with every target line of the prune, and the plain candidates
+    # are all still there, scored as before
+    with_kept = kept.inst[(kept.inst[:, :2] == np.sort(worst)).all(axis=1)]
+    assert {tuple(r) for r in with_kept[:, 2:].tolist()} >= {
+        tuple(r) for r in plain.inst[:, 2:].tolist() if not set(r) & set(worst.tolist())}
+    assert tools >= {tuple(r) for r in plain.inst[:, :2].tolist()}
+    torch.testing.assert_close(kept.part, exact, rtol=1e-5, atol=1e-5)
+
+
+def test_strips_sample_along_and_beside_a_line() -> None:
+    # a 20 x 40 line image (the full image 40 x 80): a bright vertical band, columns 9 to 11
+    img = torch.full((3, 20, 40), -0.5)
+    img[:, :, 9:12] = 0.5
+    img[1, :, 12:] = 0.0  # green to the band's right only
+    half = torch.tensor([39 / 2, 19 / 2])
+    pix = torch.tensor([[10.0, 2.0], [10.0, 17.0], [30.0, 10.0]])  # line-image pixels
+    coords = pix / half - 1.0
+    st = sample_strips(img, coords, torch.tensor([[0, 1], [1, 0], [0, 2]]), offset=3.0)
+    assert st.shape == (3, STRIP_SAMPLES, 3, 3)
+    assert torch.allclose(st[0, :, 1], torch.full((STRIP_SAMPLES, 3), 0.5))  # on the band
+    # beside it: green to the right (side 0, along -n; n points left of a line going down),
+    # dark to the left
+    assert torch.allclose(st[0, :, 0, 1], torch.zeros(STRIP_SAMPLES))
+    assert torch.allclose(st[0, :, 2], torch.full((STRIP_SAMPLES, 3), -0.5))
+    # the line listed the other way: the samples reversed and the sides swapped
+    torch.testing.assert_close(st[1], st[0].flip(0).flip(1))
+    assert not torch.allclose(st[2, :, 1], st[0, :, 1])  # a line leaving the band
+
+
+def test_a_line_scorer_that_reads_pixels_is_symmetric_and_needs_the_image() -> None:
+    torch.manual_seed(0)
+    fn = TaskFunction("line_to_line", line_pixels=True).eval()
+    patches, bits, coords, xy = _inputs(12, seed=5)
+    img = torch.rand(3, 160, 160) - 0.5
+    lines = torch.tensor([[0, 1], [2, 5], [7, 3]])
+    assert fn.line_head is not None
+    with torch.no_grad():
+        h0, ns = fn.node_inputs(patches, bits, coords)
+        s = fn.line_head(h0, coords, ns, lines, img)
+        torch.testing.assert_close(fn.line_head(h0, coords, ns, lines.flip(1), img), s)
+        other = fn.line_head(h0, coords, ns, lines, img.flip(2))
+        assert not torch.allclose(other, s)  # the pixels along the line count
+        with pytest.raises(ValueError, match="line image"):
+            fn.line_head(h0, coords, ns, lines)
+        cand = fn.candidates(h0, coords, ns, xy, PruneSizes(nodes=6, lines=5), image=img)
+        torch.testing.assert_close(cand.part, fn.part_scores(h0, coords, ns, cand.inst, img))

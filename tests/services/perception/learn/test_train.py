@@ -128,3 +128,30 @@ def test_an_ensemble_trains_its_members_in_processes_and_resumes(tmp_path: Path,
     member1 = [p for f in fns for p in f.members[1].parameters()]  # type: ignore[union-attr]
     for x, y in zip(member1, _weights(single.model_path), strict=True):
         torch.testing.assert_close(x.detach(), y)
+
+
+def test_line_pixels_add_line_images_to_a_cache_and_train(tmp_path: Path, cache_dir: str
+                                                          ) -> None:
+    from covgs_perception.learn import data
+
+    cfg = TrainConfig.from_dict({**SMALL, "steps": 3, "cache_dir": cache_dir})
+    train(cfg, _data(), tmp_path / "plain.pt")
+    stamps = {p: p.stat().st_mtime_ns for p in Path(cache_dir).rglob("*.npz")}
+    assert stamps and not any(p.name.endswith(".lines.npz") for p in stamps)
+    lp = TrainConfig.from_dict({**cfg.to_dict(), "line_pixels": True})
+    res = train(lp, _data(), tmp_path / "lines.pt")
+    after = {p: p.stat().st_mtime_ns for p in Path(cache_dir).rglob("*.npz")}
+    # the features' files are reused as they are, the line images are added beside them
+    assert all(after[p] == t for p, t in stamps.items())
+    assert sorted(p for p in after if p not in stamps) == sorted(
+        p.with_name(p.name.replace(".npz", ".lines.npz")) for p in stamps)
+    opened = data.open_dataset(_data()[0])
+    v = data.prepare_dataset(opened, 0, lp.prep_config(), cache_dir)[0]
+    assert v.line_images is not None and v.line_images.shape[0] == v.n_frames
+    assert v.line_images.shape[1:] == (v.size[1] // 2, v.size[0] // 2, 3)
+    model = load_model(res.model_path)
+    assert model.cfg.line_pixels
+    img = next(iter(_data()[0].frames(0))).images["cam0"]
+    blocks = model.select({"cam0": img})
+    assert [b.kind for b in blocks] == ["point_to_point", "line_to_line"]
+    assert np.isfinite(blocks[1].error).all()
