@@ -72,6 +72,8 @@ class ModelConfig:
     use_coords: bool = True
     run_keypoints: int = 200
     run_nodes: int = 24
+    run_line_nodes: int = 48  # top nodes per line role: a pair of them makes a line, and the
+    # head's two ends are rarely both among the top 24 (LL validation: 24% -> 28% of frames)
     run_lines: int = 32
     min_line_length: float = 12.0
     grid: tuple[int, int] | None = None  # ORB quota per tile (columns, rows); None: global
@@ -89,7 +91,7 @@ class ModelConfig:
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
-RUN_TIME = ("run_keypoints", "run_nodes", "run_lines", "min_line_length", "stick",
+RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "min_line_length", "stick",
             "stick_radius", "stick_moved")
 
 
@@ -194,8 +196,8 @@ class TaskModel:
         self.extractor = self._new_extractor()
         self._extractors: dict[str, FeatureExtractor] = {"": self.extractor}
         self._pool: ThreadPoolExecutor | None = None
-        self.sizes = PruneSizes(nodes=cfg.run_nodes, lines=cfg.run_lines,
-                                min_line_length=cfg.min_line_length)
+        self.sizes = PruneSizes(nodes=cfg.run_nodes, line_nodes=cfg.run_line_nodes,
+                                lines=cfg.run_lines, min_line_length=cfg.min_line_length)
         self._previous: dict[str, tuple[float | None, np.ndarray]] = {}
         self._picks: dict[str, list[_Pick | None]] = {}  # camera -> last choice per constraint
 

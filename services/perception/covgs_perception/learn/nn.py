@@ -283,6 +283,7 @@ class PruneSizes:
     min_line_length: float = 12.0  # pixels
     explore_nodes: int = 0  # training: random extra nodes per role
     explore_lines: int = 0  # training: random extra lines per role
+    line_nodes: int | None = None  # top-M nodes per line role (None: ``nodes``)
 
 
 class TaskFunction(nn.Module):
@@ -321,15 +322,17 @@ class TaskFunction(nn.Module):
 
         ``keep`` (k,), an instance whose parts join their roles' pools whatever they score
         (the followed choice: its target then pairs with every tool part, and the other way).
-        With ``sizes.nodes >= N`` and ``sizes.lines`` at least the number of lines this equals
-        the exhaustive enumeration (same instances, same order of roles).
+        With ``sizes.nodes`` (and ``line_nodes``) ``>= N`` and ``sizes.lines`` at least the
+        number of lines this equals the exhaustive enumeration (same instances, same order of
+        roles).
         """
         n = h0.shape[0]
         s = node_scores.detach().cpu().numpy()
         per_role: list[tuple[np.ndarray, torch.Tensor]] = []
         for r, g in enumerate(self.struct.groups):
             own = None if keep is None else np.sort(np.asarray(keep)[list(g)]).astype(np.int64)
-            top = _top(s[:, r], sizes.nodes)
+            m = sizes.nodes if len(g) == 1 or sizes.line_nodes is None else sizes.line_nodes
+            top = _top(s[:, r], m)
             if rng is not None and sizes.explore_nodes > 0:
                 top = np.union1d(top, rng.choice(n, min(n, sizes.explore_nodes), replace=False))
             if own is not None:

@@ -105,6 +105,7 @@ class TrainConfig:
     explore_lines: int = 12
     run_keypoints: int = 800
     run_nodes: int = 24
+    run_line_nodes: int = 48  # ModelConfig.run_line_nodes
     run_lines: int = 32
     min_line_length: float = 12.0
     target_temp: float = 0.1  # T of the selection's free energy (objectives.order_loss)
@@ -138,8 +139,9 @@ class TrainConfig:
     # an ORB keypoint quota per image tile (None: the strongest corners of the whole image)
     use_motion: bool = True  # a node input: how fast the feature moves (demonstrations: the
     # flow to t + track_delta; at run time: back to the camera's previous image)
-    line_pixels: bool = False  # the line scorer also reads the image along each line
-    # (nn.LineScorer; the demonstrations' kept frames then keep a half-size copy each)
+    line_pixels: bool = True  # the line scorer also reads the image along each line
+    # (nn.LineScorer; the demonstrations' kept frames then keep a half-size copy each). The
+    # selected LL tool line was right in 13% of validation frames without, 21% with (README)
     orb_fine: bool = True  # and the best corner of each half-size tile (FeatureExtractor.fine):
     # a nail-axis line then exists among the features of 96-100% of robot frames, 24-52% without
     checkpoint_every: int = 100
@@ -156,8 +158,8 @@ class TrainConfig:
 
         for name in ("steps", "n1", "batch_frames", "sim_batch_frames", "max_keypoints",
                      "frame_stride", "track_delta", "hidden", "z_dim", "mp_steps",
-                     "train_nodes", "train_lines", "run_keypoints", "run_nodes", "run_lines",
-                     "checkpoint_every", "threads"):
+                     "train_nodes", "train_lines", "run_keypoints", "run_nodes", "run_line_nodes",
+                     "run_lines", "checkpoint_every", "threads"):
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
                  "must be an integer >= 1")
         for name in ("n2", "explore_nodes", "explore_lines", "seed", "mine"):
@@ -210,7 +212,8 @@ class TrainConfig:
         return ModelConfig(
             hidden=self.hidden, z_dim=self.z_dim, mp_steps=self.mp_steps,
             patch_size=self.patch_size, use_desc=self.use_desc, use_coords=self.use_coords,
-            run_keypoints=self.run_keypoints, run_nodes=self.run_nodes, run_lines=self.run_lines,
+            run_keypoints=self.run_keypoints, run_nodes=self.run_nodes,
+            run_line_nodes=self.run_line_nodes, run_lines=self.run_lines,
             min_line_length=self.min_line_length,
             grid=self.grid_for(self.run_keypoints), fine_grid=self.orb_fine,
             use_motion=self.use_motion, line_pixels=self.line_pixels)
@@ -579,8 +582,9 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     sim_fns = copy.deepcopy(fns)
     opt = torch.optim.Adam(fns.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     opt_sim = torch.optim.Adam(sim_fns.parameters(), lr=config.sim_lr)
-    sizes = PruneSizes(config.train_nodes, config.train_lines, config.min_line_length,
-                       config.explore_nodes, config.explore_lines)
+    sizes = PruneSizes(nodes=config.train_nodes, lines=config.train_lines,
+                       min_line_length=config.min_line_length,
+                       explore_nodes=config.explore_nodes, explore_lines=config.explore_lines)
     ow = objectives.OrderWeights(config.alpha, config.tau, config.lambda_goal, config.lambda_rest,
                                  config.target_temp, config.lambda_move)
     history: dict[str, list[tuple[int, float]]] = {}

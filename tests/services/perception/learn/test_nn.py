@@ -162,3 +162,16 @@ def test_a_line_scorer_that_reads_pixels_is_symmetric_and_needs_the_image() -> N
             fn.line_head(h0, coords, ns, lines)
         cand = fn.candidates(h0, coords, ns, xy, PruneSizes(nodes=6, lines=5), image=img)
         torch.testing.assert_close(cand.part, fn.part_scores(h0, coords, ns, cand.inst, img))
+
+
+def test_line_roles_prune_to_their_own_number_of_nodes() -> None:
+    torch.manual_seed(0)
+    fn = TaskFunction("point_to_line").eval()
+    patches, bits, coords, xy = _inputs(40, seed=6)
+    with torch.no_grad():
+        h0, ns = fn.node_inputs(patches, bits, coords)
+        cand = fn.candidates(h0, coords, ns, xy, PruneSizes(nodes=4, line_nodes=10, lines=400,
+                                                            min_line_length=0.0))
+    s = ns.numpy()
+    assert set(cand.inst[:, 0].tolist()) == set(np.argsort(-s[:, 0])[:4].tolist())
+    assert set(cand.inst[:, 1:].reshape(-1).tolist()) == set(np.argsort(-s[:, 1])[:10].tolist())

@@ -134,8 +134,9 @@ def test_line_pixels_add_line_images_to_a_cache_and_train(tmp_path: Path, cache_
                                                           ) -> None:
     from covgs_perception.learn import data
 
-    cfg = TrainConfig.from_dict({**SMALL, "steps": 3, "cache_dir": cache_dir})
-    train(cfg, _data(), tmp_path / "plain.pt")
+    cfg = TrainConfig.from_dict({**SMALL, "steps": 3, "cache_dir": cache_dir,
+                                 "line_pixels": False})
+    assert not load_model(train(cfg, _data(), tmp_path / "plain.pt").model_path).cfg.line_pixels
     stamps = {p: p.stat().st_mtime_ns for p in Path(cache_dir).rglob("*.npz")}
     assert stamps and not any(p.name.endswith(".lines.npz") for p in stamps)
     lp = TrainConfig.from_dict({**cfg.to_dict(), "line_pixels": True})
