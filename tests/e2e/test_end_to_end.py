@@ -35,8 +35,9 @@ W, H = 160, 120  # small frames: every process here pays per pixel
 #: every second frame of these 30-40 frame demonstrations (the default 4 leaves too few)
 TINY = {"steps": 150, "n1": 3, "n2": 1, "batch_frames": 2, "sim_batch_frames": 2,
         "max_keypoints": 32, "hidden": 8, "z_dim": 4, "checkpoint_every": 100, "threads": 1,
-        "run_keypoints": 48, "run_nodes": 8, "run_lines": 8, "train_nodes": 8, "train_lines": 8,
-        "explore_nodes": 4, "explore_lines": 4, "frame_stride": 2}
+        "run_keypoints": 48, "run_nodes": 8, "run_line_nodes": 8, "run_lines": 8,
+        "train_nodes": 8, "train_lines": 8, "explore_nodes": 4, "explore_lines": 4,
+        "frame_stride": 2}
 
 
 @pytest.fixture
