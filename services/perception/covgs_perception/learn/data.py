@@ -223,6 +223,45 @@ def _track_exact(images: list[np.ndarray], keep: list[int], out: dict[str, np.nd
 JOIN_PX = 1.0  # a keypoint within this of a live track follows that track
 
 
+def nearest_within(xy: np.ndarray, pts: np.ndarray, radius: float) -> np.ndarray:
+    """For each point of ``xy`` the index of the nearest of ``pts`` no farther than
+    ``radius`` (ties: the lowest index), or -1. Exact, found among the 3 x 3 grid cells of side
+    ``radius`` around the point instead of against every point (a video's pool holds thousands
+    of tracks, and the all-pairs distances were a third of its preparation time).
+
+    Shapes: xy (c, 2), pts (R, 2) -> (c,) int64.
+    """
+    best_d = np.full(len(xy), np.inf, np.float32)
+    best_j = np.full(len(xy), -1, np.int64)
+    if not len(pts) or not len(xy):
+        return best_j
+
+    def key(cells: np.ndarray) -> np.ndarray:
+        return (cells[:, 0] + _CELL_OFF) * _CELL_ROW + (cells[:, 1] + _CELL_OFF)
+
+    pcell = np.floor(pts / radius).astype(np.int64)
+    order = np.argsort(key(pcell), kind="stable")
+    sorted_keys = key(pcell)[order]
+    qcell = np.floor(xy / radius).astype(np.int64)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            q = key(qcell + np.array([dx, dy]))
+            lo = np.searchsorted(sorted_keys, q, "left")
+            hi = np.searchsorted(sorted_keys, q, "right")
+            for k in range(int((hi - lo).max())):
+                has = np.nonzero(lo + k < hi)[0]
+                j = order[lo[has] + k]
+                d = np.linalg.norm(xy[has] - pts[j], axis=-1)
+                better = (d < best_d[has]) | ((d == best_d[has]) & (j < best_j[has]))
+                best_d[has[better]] = d[better]
+                best_j[has[better]] = j[better]
+    return np.where(best_d <= radius, best_j, -1)
+
+
+_CELL_OFF = 1 << 20  # grid cells of nearest_within, shifted to be non-negative ...
+_CELL_ROW = 1 << 22  # ... and numbered row by row
+
+
 class _TrackPool:
     """Point tracks over a video (pyramidal LK, forward-backward checked), shared by the
     keypoints of every kept frame. A merged track follows its ``parent`` at a fixed offset."""
@@ -258,10 +297,8 @@ class _TrackPool:
         roots = self._roots()
         ids = np.full(len(xy), -1, np.int64)
         if len(roots) and len(xy):
-            d = np.linalg.norm(xy[:, None, :] - self.pos[roots][None, :, :], axis=-1)
-            j = np.argmin(d, axis=1)
-            near = d[np.arange(len(xy)), j] <= JOIN_PX
-            ids[near] = roots[j[near]]
+            j = nearest_within(xy, self.pos[roots], JOIN_PX)
+            ids[j >= 0] = roots[j[j >= 0]]
         new = np.where(ids < 0)[0]
         m = len(self.pos)
         ids[new] = m + np.arange(len(new))

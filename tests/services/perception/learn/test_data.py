@@ -40,3 +40,20 @@ def test_episodes_are_prepared_one_by_one_into_the_cache(tmp_path: Path) -> None
     every = data.prepare_dataset(od, 0, cfg, cache)
     assert [v.episode for v in every] == [0, 1]
     np.testing.assert_array_equal(every[1].xy, only[0].xy)
+
+
+def test_nearest_within_equals_the_all_pairs_search() -> None:
+    rng = np.random.default_rng(0)
+    for trial in range(60):
+        pts = rng.uniform(-5, 60, (int(rng.integers(1, 300)), 2)).astype(np.float32)
+        xy = rng.uniform(-5, 60, (int(rng.integers(1, 200)), 2)).astype(np.float32)
+        if trial % 2:  # on the grid's cell borders, and ties
+            pts[: len(pts) // 2] = np.round(pts[: len(pts) // 2])
+            xy = np.round(xy)
+        radius = float(rng.choice([0.5, 1.0, 3.0]))
+        d = np.linalg.norm(xy[:, None, :] - pts[None], axis=-1)
+        j = np.argmin(d, axis=1)
+        want = np.where(d[np.arange(len(xy)), j] <= radius, j, -1)
+        np.testing.assert_array_equal(data.nearest_within(xy, pts, radius), want)
+    assert (data.nearest_within(np.zeros((3, 2), np.float32), np.zeros((0, 2), np.float32),
+                                1.0) == -1).all()
