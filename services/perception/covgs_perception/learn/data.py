@@ -231,7 +231,7 @@ def nearest_within(xy: np.ndarray, pts: np.ndarray, radius: float) -> np.ndarray
 
     Shapes: xy (c, 2), pts (R, 2) -> (c,) int64.
     """
-    best_d = np.full(len(xy), np.inf, np.float32)
+    best_d = np.full(len(xy), np.inf, np.result_type(xy, pts, np.float32))
     best_j = np.full(len(xy), -1, np.int64)
     if not len(pts) or not len(xy):
         return best_j

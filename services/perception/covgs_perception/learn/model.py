@@ -19,13 +19,13 @@ starts the camera afresh (every feature still), as does :meth:`TaskModel.reset_m
 
 With ``ModelConfig.stick > 0`` the previous frame's choice is followed too: the features are
 tracked back into the camera's previous image, the ones that were the last choice's nodes
-(within ``stick_radius``) form that instance again, it joins the candidates, and every
-candidate gets ``stick`` logits per role whose part it shares with it. A new instance then
-wins only when it scores that much better: the selection stops flipping between near-ties
-(ConAcc), while a choice that cannot be followed (lost, occluded) is made afresh. The tool's
-part holds only once it has moved ``stick_moved`` pixels since it was chosen: a choice made
-while the arm stands still (a trial's first frames) rests on appearance alone, and holding it
-kept a still background feature as "the tool" when the arm then moved.
+(within ``stick_radius``) form that instance again, its tool part and its target part join
+their roles' candidate parts, and every candidate gets ``stick`` logits per role whose part
+it shares with it. A new instance then wins only when it scores that much better: the
+selection stops flipping between near-ties (ConAcc), while a choice that cannot be followed
+(lost, occluded) is made afresh. The tool's part holds only once it has moved
+``stick_moved`` pixels from where it was chosen: a choice made while the arm stands still (a
+trial's first frames) rests on appearance alone.
 """
 
 from __future__ import annotations
