@@ -308,10 +308,10 @@ class TaskModel:
                 continue
             groups = fn.struct.groups
             if followed is not None:
-                assert follow is not None
+                follow, pick = followed
                 shared = _shared_roles(cand.inst, follow, groups).astype(np.float32)
                 # the tool's part (role 0) holds only once it has been seen to move
-                if followed[1].moved[list(groups[0])].max() \
+                if pick.moved[list(groups[0])].max() \
                         < self.cfg.stick_moved * _px_scale(feats):
                     shared[:, 0] = 0.0
                 b = b + self.cfg.stick * torch.from_numpy(shared.sum(axis=1))
