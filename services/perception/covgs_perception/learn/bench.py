@@ -24,7 +24,7 @@ import torch
 from covgs_shared.task import load_task
 
 from covgs_perception.learn.features import FeatureExtractor, Features, line_image
-from covgs_perception.learn.model import TaskModel, build_functions, load_model
+from covgs_perception.learn.model import TaskModel, build_functions, load_model, parse_settings
 
 
 def clutter_image(width: int = 640, height: int = 480, seed: int = 0) -> np.ndarray:
@@ -85,6 +85,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs bench selection") -> 
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a run-time setting of the model (repeat; see covgs eval selection)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -101,6 +103,11 @@ def main(argv: list[str] | None = None, prog: str = "covgs bench selection") -> 
             print(f"{prog}: --members must be >= 1", file=sys.stderr)
             return 2
         model = TaskModel(task, cfg, build_functions(task, cfg, members))
+    try:
+        model.set_run_time(**parse_settings(a.set))
+    except ValueError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
     if a.image:
         bgr = cv2.imread(a.image)
         if bgr is None:

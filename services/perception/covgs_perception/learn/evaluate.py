@@ -33,7 +33,7 @@ from covgs_shared.task import ConstraintSpec
 
 from covgs_perception.learn import data, graphs
 from covgs_perception.learn.features import Features
-from covgs_perception.learn.model import Selection, TaskModel, ensemble, load_model
+from covgs_perception.learn.model import Selection, TaskModel, ensemble, load_model, parse_settings
 
 MARGIN_PX = 4.0
 ANGLE_DEG = 10.0
@@ -322,6 +322,9 @@ def selection_main(argv: list[str] | None = None, prog: str = "covgs eval select
     ap.add_argument("--stick", type=float, default=None,
                     help="logits for following the previous frame's choice (default: the "
                     "model's; 0 selects every frame afresh)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a run-time setting of the model (repeat): run_nodes, run_line_nodes, "
+                    "run_lines, run_instances, stick... (see ModelConfig)")
     a = ap.parse_args(argv)
     import torch
 
@@ -331,11 +334,14 @@ def selection_main(argv: list[str] | None = None, prog: str = "covgs eval select
     except (OSError, ValueError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
-    if a.stick is not None:
-        if a.stick < 0:
-            print(f"{prog}: --stick must be >= 0", file=sys.stderr)
-            return 2
-        model.cfg.stick = a.stick
+    try:
+        settings = parse_settings(a.set)
+        if a.stick is not None:
+            settings["stick"] = str(a.stick)
+        model.set_run_time(**settings)
+    except ValueError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
     try:
         ev = evaluate_selection(model, list(a.videos), a.seed, a.max_frames,
                                 log=lambda s: print(s, file=sys.stderr))

@@ -75,6 +75,7 @@ class ModelConfig:
     run_line_nodes: int = 48  # top nodes per line role: a pair of them makes a line, and the
     # head's two ends are rarely both among the top 24 (LL validation: 24% -> 28% of frames)
     run_lines: int = 32
+    run_instances: int | None = None  # graphs encoded per constraint: the best part-score sums
     min_line_length: float = 12.0
     grid: tuple[int, int] | None = None  # ORB quota per tile (columns, rows); None: global
     fine_grid: bool = False  # and one corner per tile of the grid halved (FeatureExtractor)
@@ -91,8 +92,20 @@ class ModelConfig:
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
-RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "min_line_length", "stick",
-            "stick_radius", "stick_moved")
+RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
+            "min_line_length", "stick", "stick_radius", "stick_moved")
+
+
+def parse_settings(items: list[str]) -> dict[str, str]:
+    """``KEY=VALUE`` strings (command-line ``--set``) -> {key: value} for
+    :meth:`TaskModel.set_run_time`. Raises ValueError on an item without ``=``."""
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set wants KEY=VALUE, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
 
 
 @dataclass
@@ -193,13 +206,39 @@ class TaskModel:
         self.functions = functions.eval()
         self._fns: list[TaskFunction] = [cast(TaskFunction, f) for f in functions]
         self.info: dict[str, Any] = dict(info or {})
+        self._pool: ThreadPoolExecutor | None = None
+        self._configure()
+
+    def _configure(self) -> None:
+        cfg = self.cfg
         self.extractor = self._new_extractor()
         self._extractors: dict[str, FeatureExtractor] = {"": self.extractor}
-        self._pool: ThreadPoolExecutor | None = None
         self.sizes = PruneSizes(nodes=cfg.run_nodes, line_nodes=cfg.run_line_nodes,
-                                lines=cfg.run_lines, min_line_length=cfg.min_line_length)
+                                lines=cfg.run_lines, min_line_length=cfg.min_line_length,
+                                instances=cfg.run_instances)
         self._previous: dict[str, tuple[float | None, np.ndarray]] = {}
         self._picks: dict[str, list[_Pick | None]] = {}  # camera -> last choice per constraint
+
+    def set_run_time(self, **values: Any) -> None:
+        """Change fields of :data:`RUN_TIME` (the pruning sizes, ``stick``...) of a loaded model;
+        the image history starts afresh. Raises ValueError naming a bad field."""
+        new = dataclasses.replace(self.cfg)
+        for key, value in values.items():
+            if key not in RUN_TIME:
+                raise ValueError(f"{key!r} is not a run-time setting; those are {list(RUN_TIME)}")
+            if key == "run_instances" and value in (None, "none", "None"):
+                setattr(new, key, None)
+                continue
+            kind = float if key in ("min_line_length", "stick", "stick_radius", "stick_moved") else int
+            try:
+                v = kind(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"{key} must be a number, got {value!r}") from None
+            if v < 0 or (kind is int and v < 1):
+                raise ValueError(f"{key} must be {'>= 0' if kind is float else '>= 1'}, got {value!r}")
+            setattr(new, key, v)
+        self.cfg = new
+        self._configure()
 
     def _new_extractor(self) -> FeatureExtractor:
         cfg = self.cfg

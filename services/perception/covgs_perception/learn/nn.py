@@ -284,6 +284,7 @@ class PruneSizes:
     explore_nodes: int = 0  # training: random extra nodes per role
     explore_lines: int = 0  # training: random extra lines per role
     line_nodes: int | None = None  # top-M nodes per line role (None: ``nodes``)
+    instances: int | None = None  # top-K instances by their part scores (None: every pairing)
 
 
 class TaskFunction(nn.Module):
@@ -322,9 +323,10 @@ class TaskFunction(nn.Module):
 
         ``keep`` (k,), an instance whose parts join their roles' pools whatever they score
         (the followed choice: its target then pairs with every tool part, and the other way).
-        With ``sizes.nodes`` (and ``line_nodes``) ``>= N`` and ``sizes.lines`` at least the
-        number of lines this equals the exhaustive enumeration (same instances, same order of
-        roles).
+        With ``sizes.nodes`` (and ``line_nodes``) ``>= N``, ``sizes.lines`` at least the
+        number of lines and ``sizes.instances`` ``None`` this equals the exhaustive enumeration
+        (same instances, same order of roles). ``sizes.instances`` keeps the pairings of the
+        best part-score sums only (and ``keep``'s): the graph encoder's cost is per instance.
         """
         n = h0.shape[0]
         s = node_scores.detach().cpu().numpy()
@@ -360,7 +362,22 @@ class TaskFunction(nn.Module):
         (pa, sa), (pb, sb) = per_role
         inst, pair = combine_parts(pa, pb)
         part = sa[torch.as_tensor(pair[:, 0])] + sb[torch.as_tensor(pair[:, 1])]
+        if sizes.instances is not None and len(inst) > sizes.instances:
+            chosen = _top(part.detach().cpu().numpy(), sizes.instances)
+            if keep is not None:
+                own_row = self._canonical(np.asarray(keep)[None])
+                chosen = np.union1d(chosen, np.nonzero((self._canonical(inst) == own_row)
+                                                       .all(axis=1))[0])
+            inst, part = inst[chosen], part[torch.as_tensor(chosen)]
         return Candidates(inst, part)
+
+    def _canonical(self, inst: np.ndarray) -> np.ndarray:
+        """Instances (K, k) with each line's two nodes in index order (as the pruning lists them)."""
+        out = inst.copy()
+        for g in self.struct.groups:
+            if len(g) == 2:
+                out[:, list(g)] = np.sort(inst[:, list(g)], axis=1)
+        return out
 
     def exhaustive(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
                    xy: np.ndarray, min_line_length: float, image: torch.Tensor | None = None

@@ -176,3 +176,26 @@ def test_cameras_selected_in_parallel_match_one_by_one() -> None:
         for x, y in zip(both, one, strict=True):
             np.testing.assert_allclose(x.pixels, y.pixels)
             np.testing.assert_allclose(x.scores, y.scores, rtol=1e-5)
+
+
+def test_run_time_settings_change_the_pruning_and_name_a_bad_field() -> None:
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+    m = _model(False, stick=0.0)
+    m.set_run_time(run_instances="5", run_lines=4, stick="1.5")
+    assert (m.sizes.instances, m.sizes.lines, m.cfg.stick) == (5, 4, 1.5)
+    assert m.keeps_history
+    feats = m.features(img, "cam0", 1.0)
+    p, b, c, mo = feature_tensors(feats)
+    with torch.no_grad():
+        for fn in m._fns:
+            h0, ns = fn.node_inputs(p, b, c, mo)
+            assert len(fn.candidates(h0, c, ns, feats.xy, m.sizes).inst) <= 5
+    m.set_run_time(run_instances="none")
+    assert m.sizes.instances is None
+    with pytest.raises(ValueError, match="'hidden' is not a run-time setting"):
+        m.set_run_time(hidden=8)
+    with pytest.raises(ValueError, match="run_nodes must be >= 1"):
+        m.set_run_time(run_nodes=0)
+    with pytest.raises(ValueError, match="stick must be a number"):
+        m.set_run_time(stick="lots")
+    assert m.sizes.nodes == ModelConfig().run_nodes  # a refused change changes nothing

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -175,3 +177,26 @@ def test_line_roles_prune_to_their_own_number_of_nodes() -> None:
     s = ns.numpy()
     assert set(cand.inst[:, 0].tolist()) == set(np.argsort(-s[:, 0])[:4].tolist())
     assert set(cand.inst[:, 1:].reshape(-1).tolist()) == set(np.argsort(-s[:, 1])[:10].tolist())
+
+
+def test_the_instance_prune_keeps_the_best_part_sums_and_the_kept_instance() -> None:
+    torch.manual_seed(0)
+    fn = TaskFunction("line_to_line").eval()
+    patches, bits, coords, xy = _inputs(40, seed=4)
+    sizes = PruneSizes(nodes=8, lines=6, min_line_length=10.0)
+    with torch.no_grad():
+        h0, ns = fn.node_inputs(patches, bits, coords)
+        every = fn.candidates(h0, coords, ns, xy, sizes)
+        assert len(every.inst) > 20
+        few = fn.candidates(h0, coords, ns, xy, dataclasses.replace(sizes, instances=10))
+        best = np.argsort(-every.part.numpy(), kind="stable")[:10]
+        assert len(few.inst) == 10
+        assert {tuple(r) for r in few.inst.tolist()} == {tuple(r) for r in every.inst[best].tolist()}
+        torch.testing.assert_close(few.part, fn.part_scores(h0, coords, ns, few.inst))
+        # a held instance outside the ten survives, its line given in either order
+        worst = every.inst[int(np.argmin(every.part.numpy()))]
+        keep = np.concatenate([worst[:2][::-1], worst[2:]])
+        held = fn.candidates(h0, coords, ns, xy, dataclasses.replace(sizes, instances=10),
+                             keep=keep)
+    assert len(held.inst) == 11
+    assert (held.inst == worst).all(axis=1).any()
