@@ -31,7 +31,7 @@ def record(out: str | Path, hammer: str, episodes: int, robot: bool = False,
            random_motion: bool = False, cameras: str | None = None, seed: int = 0,
            fps: int = DEFAULT_FPS, frames: tuple[int, int] = (60, 180),
            render_size: tuple[int, int] | None = None, workers: int | None = None,
-           nail: str | None = None, log: bool = True) -> Path:
+           nail: str | None = None, log: bool = True, vary_demonstrator: bool = False) -> Path:
     """Record ``episodes`` episodes into a new dataset at ``out``; returns its path."""
     if random_motion and not robot:
         raise ValueError("--random-motion needs --robot")
@@ -42,11 +42,12 @@ def record(out: str | Path, hammer: str, episodes: int, robot: bool = False,
     rig = load_cameras(cameras)
     n_workers = default_workers(len(rig.cameras)) if workers is None else workers
     scene = Scene(cameras=rig, hammer=hammer, seed=seed, render_size=render_size, nail=nail,
-                  render_workers=n_workers)
+                  render_workers=n_workers, vary_demonstrator=vary_demonstrator)
     kind = "robot" if robot else "human"
     motion = "random" if random_motion else ("scripted" if robot else "human")
     info = {"joint_names": scene.joint_names, "task": "hammering", "robot_type": "kuka_iiwa",
             "generator": "covgs_sim.demos", "kind": kind, "motion": motion, "seed": seed,
+            "vary_demonstrator": vary_demonstrator,
             "hammer_file": str(scene.hammer_spec.source),
             "cameras_file": str(rig.source) if rig.source else None}
     t_start = time.perf_counter()
@@ -69,6 +70,8 @@ def record(out: str | Path, hammer: str, episodes: int, robot: bool = False,
                         "seed": ep_seed, "grasp": {"offset": scene.grasp.offset,
                                                    "roll_deg": scene.grasp.roll_deg},
                         "split": scene.hammer_spec.split, "radii": scene.truth().radii}
+                if not robot and vary_demonstrator:
+                    meta["look"] = {r: list(c) for r, c in scene.colours().items()}
                 writer.end_episode(meta)
                 if log:
                     print(f"episode {ep}: {n} frames ({time.perf_counter() - t_start:.1f} s so far)",
@@ -144,6 +147,9 @@ def main(argv: list[str] | None = None, prog: str = "covgs demos") -> int:
     r.add_argument("--height", type=int, default=None)
     r.add_argument("--workers", type=int, default=None,
                    help="render processes (default: one per camera, at most the CPU count)")
+    r.add_argument("--vary-demonstrator", action="store_true",
+                   help="human demonstrations: each episode's demonstrator has a skin tone or "
+                   "gloves and a sleeve of its own (default: one bare hand and sleeve)")
     i = sub.add_parser("info", help="summarise a dataset")
     i.add_argument("path")
     args = ap.parse_args(argv)
@@ -159,7 +165,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs demos") -> int:
         record(args.out, args.hammer, args.episodes, robot=args.robot,
                random_motion=args.random_motion, cameras=args.cameras, seed=args.seed, fps=args.fps,
                frames=(args.min_frames, args.max_frames), render_size=size, workers=args.workers,
-               nail=args.nail)
+               nail=args.nail, vary_demonstrator=args.vary_demonstrator)
     except (ValueError, RuntimeError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 1

@@ -258,6 +258,37 @@ class _Part:
 
 _GROUPS = ("robot", "gripper", "hand", "hammer", "nail", "props")
 
+#: RGB skin tones of a bare-handed demonstrator, light to dark
+SKIN_TONES = ((0.96, 0.80, 0.69), (0.86, 0.64, 0.52), (0.78, 0.58, 0.42), (0.62, 0.44, 0.30),
+              (0.45, 0.30, 0.20), (0.30, 0.20, 0.14))
+GLOVE_SHARE = 0.35  # of the episodes, the demonstrator wears work gloves of any colour
+_LOOK_STREAM = 0x100C  # the episode seed's own random stream for the look (see reset)
+
+
+def demonstrator_look(rng: np.random.Generator) -> dict[str, tuple[float, float, float, float]]:
+    """Colours (RGBA) of the demonstrator's hand parts for one episode.
+
+    A bare hand of one of :data:`SKIN_TONES` or, in :data:`GLOVE_SHARE` of the episodes, a
+    glove of any hue and brightness; the sleeve of any colour. For studies of what the learner
+    ties to the demonstrator's look (the robot's gripper takes the hand's place at run time);
+    on the validation videos it made no difference beyond seed noise (see the README).
+    """
+    if rng.random() < GLOVE_SHARE:
+        hand = _hsv_rgb(rng.random(), rng.uniform(0.0, 0.9), rng.uniform(0.15, 0.95))
+    else:
+        r, g, b = np.clip(np.asarray(SKIN_TONES[int(rng.integers(len(SKIN_TONES)))])
+                          * rng.uniform(0.92, 1.08), 0.0, 1.0)
+        hand = float(r), float(g), float(b)
+    sleeve = _hsv_rgb(rng.random(), rng.uniform(0.0, 0.85), rng.uniform(0.12, 0.9))
+    return {"hand.fist": (*hand, 1.0), "hand.thumb": (*hand, 1.0), "hand.forearm": (*sleeve, 1.0)}
+
+
+def _hsv_rgb(h: float, s: float, v: float) -> tuple[float, float, float]:
+    import colorsys
+
+    r, g, b = colorsys.hsv_to_rgb(h, s, v)
+    return float(r), float(g), float(b)
+
 
 class Scene:
     """A hammering work cell. See the module docstring for frames.
@@ -265,12 +296,15 @@ class Scene:
     ``cameras``: a :class:`CameraRig`, a camera file path, or ``None`` for the default stereo
     pair. ``render_size``: (width, height) overriding every camera's resolution (K scales).
     ``render_workers``: processes that render in parallel (0: render in this process).
+    ``vary_demonstrator``: every :meth:`reset` dresses the demonstrator's hand anew
+    (:func:`demonstrator_look`, from the reset's seed); ``False`` (default) keeps one bare hand
+    and sleeve.
     """
 
     def __init__(self, cameras: CameraRig | str | Path | None = None,
                  hammer: str | Path | HammerSpec = "A", seed: int = 0,
                  render_size: tuple[int, int] | None = None, nail: str | Path | None = None,
-                 render_workers: int = 0) -> None:
+                 render_workers: int = 0, vary_demonstrator: bool = False) -> None:
         rig = cameras if isinstance(cameras, CameraRig) else load_cameras(cameras)
         if render_size is not None:
             rig = rig.resized(int(render_size[0]), int(render_size[1]))
@@ -288,6 +322,8 @@ class Scene:
         self._textures: dict[str, int] = {}
         self._hidden: set[str] = set()
         self._static_cache: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
+        self._colours: dict[str, tuple[float, ...]] = {}  # role -> RGBA set after building
+        self.vary_demonstrator = bool(vary_demonstrator)
         self._build()
         self.joint_names = [p.getJointInfo(self.robot, j, **self._c)[1].decode() for j in self._joints]
         self.lower = np.array([p.getJointInfo(self.robot, j, **self._c)[8] for j in self._joints])
@@ -495,6 +531,10 @@ class Scene:
         self.grasp = grasp
         self._T_flange_tool = inv_T(T_tool_flange(self.hammer_spec, grasp))
         self._layout_props(rng)
+        if self.vary_demonstrator:
+            # a stream of its own: the grasp, props and motion of a seed stay what they were
+            for role, rgba in demonstrator_look(np.random.default_rng([self.seed, _LOOK_STREAM])).items():
+                self.set_colour(role, rgba)
         q = self.home_q if q0 is None else np.asarray(q0, dtype=np.float64).reshape(-1)
         if q.shape != (7,):
             raise ValueError(f"q0 must have 7 values, got {q.shape}")
@@ -542,6 +582,19 @@ class Scene:
         self._T_world_tool = np.asarray(T_world_tool, dtype=np.float64).copy()
         self._set_pose("hammer", *matrix_pose(self._T_world_tool))
         self._place_hand()
+
+    def set_colour(self, role: str, rgba: Sequence[float]) -> None:
+        """Recolour a body (``hand.fist``, ...: see :meth:`body_ids`); render workers follow."""
+        if role not in self._roles:
+            raise ValueError(f"unknown body {role!r}; known: {sorted(self._roles)}")
+        if len(rgba) != 4:
+            raise ValueError(f"rgba needs 4 values, got {len(rgba)}")
+        p.changeVisualShape(self._roles[role], -1, rgbaColor=[float(v) for v in rgba], **self._c)
+        self._colours[role] = tuple(float(v) for v in rgba)
+
+    def colours(self) -> dict[str, tuple[float, ...]]:
+        """The bodies recoloured since the scene was built: role -> RGBA."""
+        return dict(self._colours)
 
     def set_grasp(self, grasp: Grasp) -> None:
         grasp.check(self.hammer_spec)
@@ -795,7 +848,8 @@ class Scene:
     def snapshot(self) -> dict[str, Any]:
         """What a mirror scene needs to draw the same picture (small, picklable)."""
         return {"poses": dict(self._poses), "hidden": sorted(self._hidden), "q": self._q.tolist(),
-                "hammer": str(self.hammer_spec.source), "mode": self.mode}
+                "hammer": str(self.hammer_spec.source), "mode": self.mode,
+                "colours": dict(self._colours)}
 
     def apply_snapshot(self, snap: dict[str, Any]) -> None:
         if snap["hammer"] != str(self.hammer_spec.source):
@@ -803,6 +857,9 @@ class Scene:
         self._hidden = set(snap["hidden"])
         self.mode = snap["mode"]
         self._set_q(np.asarray(snap["q"]))
+        for role, rgba in snap.get("colours", {}).items():
+            if self._colours.get(role) != tuple(rgba):
+                self.set_colour(role, rgba)
         for role, (pos, quat) in snap["poses"].items():
             self._set_pose(role, pos, quat)
 
@@ -982,7 +1039,8 @@ def worker_main(address: str, authkey_hex: str) -> None:
 
     conn = Client(address, authkey=bytes.fromhex(authkey_hex))
     ctor, cams, shm_names = conn.recv()
-    scene = Scene(cameras=ctor["rig"], hammer=ctor["hammer"], nail=ctor["nail"], render_workers=0)
+    scene = Scene(cameras=ctor["rig"], hammer=ctor["hammer"], nail=ctor["nail"], render_workers=0,
+                  vary_demonstrator=False)  # the parent's snapshots carry its colours
     # the parent owns the segments: keep this process's tracker from unlinking them at exit
     shms = {n: _attach_untracked(s) for n, s in shm_names.items()}
     bufs = {c.name: np.ndarray((c.height, c.width, 3), np.uint8, buffer=shms[c.name].buf)

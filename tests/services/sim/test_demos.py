@@ -64,3 +64,17 @@ def test_record_human_and_robot_demos(tmp_path: Path) -> None:
     qs = np.stack([f.joints for f in frames])  # type: ignore[misc]
     assert qs.shape == (40, 7) and np.ptp(qs, axis=0).max() > 0.05
     assert main(["record", "--random-motion", "--out", str(tmp_path / "x")]) == 1  # needs --robot
+
+
+def test_vary_demonstrator_records_each_episodes_look(tmp_path: Path) -> None:
+    args = ["record", "--hammer", "A", "--episodes", "2", "--width", "80", "--height", "60",
+            "--min-frames", "30", "--max-frames", "30", "--workers", "0", "--seed", "4"]
+    assert main([*args, "--out", str(tmp_path / "plain")]) == 0
+    assert main([*args, "--out", str(tmp_path / "varied"), "--vary-demonstrator"]) == 0
+    plain, varied = Dataset(tmp_path / "plain"), Dataset(tmp_path / "varied")
+    assert "look" not in plain.episodes[0].meta
+    looks = [ep.meta["look"] for ep in varied.episodes]
+    assert looks[0] != looks[1] and set(looks[0]) == {"hand.fist", "hand.thumb", "hand.forearm"}
+    # the same motion, only the hand's colours differ
+    for a, b in zip(plain.frames(0), varied.frames(0), strict=True):
+        np.testing.assert_array_equal(a.truth.T_world_tool, b.truth.T_world_tool)

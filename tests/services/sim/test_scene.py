@@ -9,7 +9,7 @@ import numpy as np
 import pybullet as p
 import pytest
 from covgs_sim.cameras import load_cameras, look_at, project
-from covgs_sim.scene import PARK_Q, Grasp, Scene
+from covgs_sim.scene import PARK_Q, SKIN_TONES, Grasp, Scene, demonstrator_look
 
 
 @pytest.fixture(scope="module")
@@ -178,6 +178,62 @@ def test_same_seed_same_frames_with_render_workers() -> None:
     finally:
         a.close()
         b.close()
+
+
+def test_demonstrator_look_is_a_skin_tone_or_a_glove_and_any_sleeve() -> None:
+    looks = [demonstrator_look(np.random.default_rng(i)) for i in range(300)]
+    for look in looks:
+        assert set(look) == {"hand.fist", "hand.thumb", "hand.forearm"}
+        assert look["hand.fist"] == look["hand.thumb"]
+        assert all(0.0 <= v <= 1.0 for c in look.values() for v in c)
+        assert all(c[3] == 1.0 for c in look.values())
+
+    def bare(rgb: np.ndarray) -> bool:  # a skin tone, brightened or darkened by at most 8%
+        ratios = [rgb / np.asarray(t) for t in SKIN_TONES]
+        return any(np.ptp(r) < 1e-9 and 0.92 <= r[0] <= 1.08 for r in ratios)
+
+    n_bare = sum(bare(np.asarray(lk["hand.fist"][:3])) for lk in looks)
+    assert 0.5 < n_bare / len(looks) < 0.8, n_bare  # GLOVE_SHARE of them wear gloves
+    sleeves = np.asarray([lk["hand.forearm"][:3] for lk in looks])
+    assert sleeves.std(0).min() > 0.15  # every channel varies
+
+
+def test_each_reset_dresses_the_demonstrator_and_the_workers_draw_it() -> None:
+    """The look follows the reset's seed, leaves the seed's grasp and props alone, and the
+    render workers draw the same pixels as the scene itself."""
+    a = Scene(hammer="B", seed=5, render_size=(160, 120), vary_demonstrator=True)
+    b = Scene(hammer="B", seed=5, render_size=(160, 120), render_workers=1, vary_demonstrator=True)
+    plain = Scene(hammer="B", seed=5, render_size=(160, 120))
+    try:
+        assert plain.colours() == {}
+        fists = []
+        for seed in (5, 6, 5):
+            for s in (a, b, plain):
+                s.reset(seed)
+                s.set_mode("human")
+                T = s.goal_pose(0.2)
+                T[:3, 3] += [0.0, 0.0, 0.12]
+                s.set_tool_pose(T)
+            assert a.grasp == plain.grasp
+            assert a.snapshot()["poses"] == plain.snapshot()["poses"]
+            ia, ib, ip = a.render(), b.render(), plain.render()
+            for k in ia:
+                np.testing.assert_array_equal(ia[k], ib[k])
+            fist = a.body_ids()["hand.fist"]
+            seen = [k for k, m in a.render_masks().items() if ((m & ((1 << 24) - 1)) == fist).sum() > 20]
+            assert seen, "the fist should be in view"
+            cam = seen[0]
+            mask = (a.render_masks()[cam] & ((1 << 24) - 1)) == fist
+            fists.append(ia[cam][mask].mean(0))
+            if a.colours()["hand.fist"] != (0.86, 0.64, 0.52, 1.0):
+                assert np.abs(ia[cam][mask].mean(0) - ip[cam][mask].mean(0)).max() > 2.0
+        assert np.abs(fists[0] - fists[1]).max() > 2.0, "seeds 5 and 6 should dress the hand apart"
+        np.testing.assert_allclose(fists[0], fists[2])
+        assert a.colours() == demonstrator_look(np.random.default_rng([5, 0x100C]))
+    finally:
+        a.close()
+        b.close()
+        plain.close()
 
 
 def test_camera_files() -> None:
