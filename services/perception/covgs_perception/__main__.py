@@ -9,6 +9,8 @@ import time
 
 from covgs_shared.bus import Node, SessionArgs, add_session_args, run_forever
 
+from covgs_perception.service import ModelLoader, Selector
+
 
 def describe_cameras(node: Node) -> list[str] | None:
     """The robot's cameras from its ``describe`` answer (the bridge contract), if it answers.
@@ -23,6 +25,19 @@ def describe_cameras(node: Node) -> list[str] | None:
     except Exception:  # no bridge yet: learn the cameras from the traffic instead
         return None
     return [c.name for c in answers[0].cameras] if answers and answers[0].cameras else None
+
+
+def loader_with(settings: dict[str, str]) -> ModelLoader:
+    """A model loader that applies run-time settings (``--set``) to every model it loads,
+    the first and each one the trainer announces later."""
+    from covgs_perception.learn.model import load_model
+
+    def load(path: str) -> Selector:
+        model = load_model(path)
+        model.set_run_time(**settings)
+        return model
+
+    return load
 
 
 def main(argv: list[str] | None = None, prog: str = "covgs perception") -> int:
@@ -40,6 +55,9 @@ def main(argv: list[str] | None = None, prog: str = "covgs perception") -> int:
     p.add_argument("--overlay", action="store_true", help="publish the images with the selection drawn")
     p.add_argument("--no-follow-jobs", action="store_true",
                    help="do not switch to new models announced by the trainer")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a run-time setting of every model served (repeat): run_instances, "
+                   "stick, run_lines... (see covgs eval selection)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads for selection (default 1: the models are small, and more "
                         "threads than free cores make it many times slower)")
@@ -54,14 +72,22 @@ def main(argv: list[str] | None = None, prog: str = "covgs perception") -> int:
 
     torch.set_num_threads(ns.threads)
 
+    from covgs_perception.learn.model import ModelConfig, parse_settings, run_time_config
     from covgs_perception.service import PerceptionService, newest_job
+
+    try:
+        settings = parse_settings(ns.set)
+        run_time_config(ModelConfig(), **settings)  # refuse a bad setting before starting
+    except ValueError as e:
+        p.error(str(e))
+
 
     node = Node("perception", SessionArgs.from_namespace(ns))
     cameras = [c for c in ns.cameras.split(",") if c] or describe_cameras(node)
     svc = PerceptionService(
         node, task=ns.task, cameras=cameras,
         overlay=ns.overlay, follow_jobs=not ns.no_follow_jobs, top_p=ns.top_p, token=ns.token,
-        trainer_url=ns.trainer_url,
+        trainer_url=ns.trainer_url, loader=loader_with(settings),
     )
     try:
         if ns.model:

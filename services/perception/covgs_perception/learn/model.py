@@ -96,6 +96,27 @@ RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_in
             "min_line_length", "stick", "stick_radius", "stick_moved")
 
 
+def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
+    """A copy of ``cfg`` with fields of :data:`RUN_TIME` changed; values may be strings (from
+    a command line). Raises ValueError naming the bad field; ``cfg`` is left as it was."""
+    new = dataclasses.replace(cfg)
+    for key, value in values.items():
+        if key not in RUN_TIME:
+            raise ValueError(f"{key!r} is not a run-time setting; those are {list(RUN_TIME)}")
+        if key == "run_instances" and value in (None, "none", "None"):
+            new.run_instances = None
+            continue
+        kind = float if key in ("min_line_length", "stick", "stick_radius", "stick_moved") else int
+        try:
+            v = kind(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{key} must be a number, got {value!r}") from None
+        if v < 0 or (kind is int and v < 1):
+            raise ValueError(f"{key} must be {'>= 0' if kind is float else '>= 1'}, got {value!r}")
+        setattr(new, key, v)
+    return new
+
+
 def parse_settings(items: list[str]) -> dict[str, str]:
     """``KEY=VALUE`` strings (command-line ``--set``) -> {key: value} for
     :meth:`TaskModel.set_run_time`. Raises ValueError on an item without ``=``."""
@@ -220,24 +241,9 @@ class TaskModel:
         self._picks: dict[str, list[_Pick | None]] = {}  # camera -> last choice per constraint
 
     def set_run_time(self, **values: Any) -> None:
-        """Change fields of :data:`RUN_TIME` (the pruning sizes, ``stick``...) of a loaded model;
-        the image history starts afresh. Raises ValueError naming a bad field."""
-        new = dataclasses.replace(self.cfg)
-        for key, value in values.items():
-            if key not in RUN_TIME:
-                raise ValueError(f"{key!r} is not a run-time setting; those are {list(RUN_TIME)}")
-            if key == "run_instances" and value in (None, "none", "None"):
-                setattr(new, key, None)
-                continue
-            kind = float if key in ("min_line_length", "stick", "stick_radius", "stick_moved") else int
-            try:
-                v = kind(value)
-            except (TypeError, ValueError):
-                raise ValueError(f"{key} must be a number, got {value!r}") from None
-            if v < 0 or (kind is int and v < 1):
-                raise ValueError(f"{key} must be {'>= 0' if kind is float else '>= 1'}, got {value!r}")
-            setattr(new, key, v)
-        self.cfg = new
+        """Change fields of :data:`RUN_TIME` (the pruning sizes, ``stick``...) of a loaded model
+        (:func:`run_time_config`); the image history starts afresh."""
+        self.cfg = run_time_config(self.cfg, **values)
         self._configure()
 
     def _new_extractor(self) -> FeatureExtractor:
