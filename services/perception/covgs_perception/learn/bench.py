@@ -5,7 +5,7 @@ N = 50, 100, 200, 400 keypoints, and the growth exponent ``a`` of ``cost ~ N^a``
 squares fit of log time on log N). Timed twice: the selection from features on (node
 encoders, pruning, graph encoders), and with the ORB extraction. Without ``--model`` the model
 is an untrained one of the default training configuration (its architecture, line pixels and
-ensemble size: what a trained default model costs).
+ensemble size: what a trained default model costs). Each figure is the median of the repeats.
 """
 
 from __future__ import annotations
@@ -43,6 +43,16 @@ def growth_exponent(ns: list[float], times: list[float]) -> float:
     return float(np.polyfit(np.log(ns), np.log(times), 1)[0])
 
 
+def _median_time(fn: Any, repeats: int) -> float:
+    """The median of ``repeats`` timed calls (s): a shared machine's hiccups do not move it."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
 def bench_selection(model: TaskModel, image: np.ndarray, ns: list[int], repeats: int
                     ) -> dict[str, Any]:
     rows = []
@@ -57,14 +67,8 @@ def bench_selection(model: TaskModel, image: np.ndarray, ns: list[int], repeats:
 
         feats = ext(image)
         model.select_features(feats)  # warm-up
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            model.select_features(feats)
-        t_sel = (time.perf_counter() - t0) / repeats
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            model.select_features(ext(image))
-        t_all = (time.perf_counter() - t0) / repeats
+        t_sel = _median_time(lambda f=feats: model.select_features(f), repeats)
+        t_all = _median_time(lambda: model.select_features(ext(image)), repeats)
         rows.append({"n": n, "n_found": len(feats), "select_ms": 1e3 * t_sel,
                      "fps": 1.0 / t_sel, "with_orb_ms": 1e3 * t_all, "fps_with_orb": 1.0 / t_all})
     found = [float(r["n_found"]) for r in rows]

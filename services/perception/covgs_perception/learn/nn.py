@@ -326,7 +326,8 @@ class TaskFunction(nn.Module):
         With ``sizes.nodes`` (and ``line_nodes``) ``>= N``, ``sizes.lines`` at least the
         number of lines and ``sizes.instances`` ``None`` this equals the exhaustive enumeration
         (same instances, same order of roles). ``sizes.instances`` keeps the pairings of the
-        best part-score sums only (and ``keep``'s): the graph encoder's cost is per instance.
+        best part-score sums only, and every pairing of ``keep``'s parts: the graph encoder's
+        cost is per instance.
         """
         n = h0.shape[0]
         s = node_scores.detach().cpu().numpy()
@@ -364,10 +365,12 @@ class TaskFunction(nn.Module):
         part = sa[torch.as_tensor(pair[:, 0])] + sb[torch.as_tensor(pair[:, 1])]
         if sizes.instances is not None and len(inst) > sizes.instances:
             chosen = _top(part.detach().cpu().numpy(), sizes.instances)
-            if keep is not None:
-                own_row = self._canonical(np.asarray(keep)[None])
-                chosen = np.union1d(chosen, np.nonzero((self._canonical(inst) == own_row)
-                                                       .all(axis=1))[0])
+            if keep is not None:  # the held parts keep every pairing (the followed choice)
+                canon, own = self._canonical(inst), self._canonical(np.asarray(keep)[None])[0]
+                shares = np.zeros(len(inst), bool)
+                for g in self.struct.groups:
+                    shares |= (canon[:, list(g)] == own[list(g)]).all(axis=1)
+                chosen = np.union1d(chosen, np.nonzero(shares)[0])
             inst, part = inst[chosen], part[torch.as_tensor(chosen)]
         return Candidates(inst, part)
 

@@ -107,6 +107,7 @@ class TrainConfig:
     run_nodes: int = 24
     run_line_nodes: int = 48  # ModelConfig.run_line_nodes
     run_lines: int = 32
+    run_instances: int = 128  # ModelConfig.run_instances
     min_line_length: float = 12.0
     target_temp: float = 0.1  # T of the selection's free energy (objectives.order_loss)
     goal_margin: float = 1.0  # end errors under this many error scales count as met
@@ -159,7 +160,7 @@ class TrainConfig:
         for name in ("steps", "n1", "batch_frames", "sim_batch_frames", "max_keypoints",
                      "frame_stride", "track_delta", "hidden", "z_dim", "mp_steps",
                      "train_nodes", "train_lines", "run_keypoints", "run_nodes", "run_line_nodes",
-                     "run_lines", "checkpoint_every", "threads"):
+                     "run_lines", "run_instances", "checkpoint_every", "threads"):
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
                  "must be an integer >= 1")
         for name in ("n2", "explore_nodes", "explore_lines", "seed", "mine"):
@@ -214,7 +215,7 @@ class TrainConfig:
             patch_size=self.patch_size, use_desc=self.use_desc, use_coords=self.use_coords,
             run_keypoints=self.run_keypoints, run_nodes=self.run_nodes,
             run_line_nodes=self.run_line_nodes, run_lines=self.run_lines,
-            min_line_length=self.min_line_length,
+            run_instances=self.run_instances, min_line_length=self.min_line_length,
             grid=self.grid_for(self.run_keypoints), fine_grid=self.orb_fine,
             use_motion=self.use_motion, line_pixels=self.line_pixels)
 

@@ -198,5 +198,10 @@ def test_the_instance_prune_keeps_the_best_part_sums_and_the_kept_instance() -> 
         keep = np.concatenate([worst[:2][::-1], worst[2:]])
         held = fn.candidates(h0, coords, ns, xy, dataclasses.replace(sizes, instances=10),
                              keep=keep)
-    assert len(held.inst) == 11
     assert (held.inst == worst).all(axis=1).any()
+    # and so does every pairing of its tool line and of its target line
+    pools = fn.candidates(h0, coords, ns, xy, sizes, keep=keep)
+    for cols in ((0, 1), (2, 3)):
+        want = {tuple(r) for r in pools.inst.tolist() if tuple(r[c] for c in cols) == tuple(worst[list(cols)])}
+        assert want and want <= {tuple(r) for r in held.inst.tolist()}
+    assert len(held.inst) < len(pools.inst)
