@@ -143,6 +143,9 @@ class TrainConfig:
     line_pixels: bool = True  # the line scorer also reads the image along each line
     # (nn.LineScorer; the demonstrations' kept frames then keep a half-size copy each). The
     # selected LL tool line was right in 13% of validation frames without, 21% with (README)
+    augment_patches: bool = False  # training: each patch turned by a random multiple of 90
+    # degrees and mirrored at random (the demonstrations show the hammer in fewer orientations
+    # than the robot's videos do)
     orb_fine: bool = True  # and the best corner of each half-size tile (FeatureExtractor.fine):
     # a nail-axis line then exists among the features of 96-100% of robot frames, 24-52% without
     checkpoint_every: int = 100
@@ -299,6 +302,21 @@ def _frame_inputs(v: data.PreparedVideo, t: int, keep: np.ndarray | None = None
         "size": v.size,
         "image": None if v.line_images is None else line_image_tensor(v.line_images[t]),
     }
+
+
+def augment_patches(patches: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """Each patch (N, P, P, 3) under a random one of the 8 symmetries of the square."""
+    k = rng.integers(0, 4, len(patches))
+    flip = rng.random(len(patches)) < 0.5
+    out = patches.clone()
+    for turns in range(4):
+        for mirrored in (False, True):
+            sel = np.nonzero((k == turns) & (flip == mirrored))[0]
+            if not len(sel) or (turns == 0 and not mirrored):
+                continue
+            x = torch.rot90(patches[torch.as_tensor(sel)], turns, dims=(1, 2))
+            out[torch.as_tensor(sel)] = torch.flip(x, dims=(2,)) if mirrored else x
+    return out
 
 
 def _subsample(v: data.PreparedVideo, t: int, labels: mining.FrameLabels | None, n: int,
@@ -862,7 +880,10 @@ def _order_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: T
             lab = pool.labels(_FrameRef(ref.video, t)) if config.targets == "agreement" else None
             keep, lab = _subsample(v, t, lab, config.train_keypoints if lab is not None else 0,
                                    rng)
-            pair.append(_frame_inputs(v, t, keep))
+            inputs = _frame_inputs(v, t, keep)
+            if config.augment_patches:
+                inputs["patches"] = augment_patches(inputs["patches"], rng)
+            pair.append(inputs)
             labs.append(lab)
         for c, fn in zip(task.constraints, fns, strict=True):
             outs = [_run_frame(fn, c, fr, sizes, rng, ow, True, config.goal_margin, config.mine,
@@ -914,7 +935,10 @@ def _sim_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: Tra
         zbars, names, zs = [], [], []
         for ref, v in frames:
             keep, _ = _subsample(v, ref.t, None, config.train_keypoints, rng)
-            o = _run_frame(fn, c, _frame_inputs(v, ref.t, keep), sizes, rng, ow,
+            inputs = _frame_inputs(v, ref.t, keep)
+            if config.augment_patches:
+                inputs["patches"] = augment_patches(inputs["patches"], rng)
+            o = _run_frame(fn, c, inputs, sizes, rng, ow,
                            with_signals=False)
             if o is None:
                 continue

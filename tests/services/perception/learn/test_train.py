@@ -9,7 +9,13 @@ import pytest
 import torch
 from covgs_perception.learn.evaluate import evaluate_selection
 from covgs_perception.learn.model import load_model
-from covgs_perception.learn.train import TrainCallbacks, TrainConfig, TrainingStopped, train
+from covgs_perception.learn.train import (
+    TrainCallbacks,
+    TrainConfig,
+    TrainingStopped,
+    augment_patches,
+    train,
+)
 from synth import SynthDataset, write_folder
 
 SMALL = {"batch_frames": 4, "sim_batch_frames": 4, "max_keypoints": 48, "train_nodes": 8,
@@ -156,3 +162,18 @@ def test_line_pixels_add_line_images_to_a_cache_and_train(tmp_path: Path, cache_
     blocks = model.select({"cam0": img})
     assert [b.kind for b in blocks] == ["point_to_point", "line_to_line"]
     assert np.isfinite(blocks[1].error).all()
+
+
+def test_augmented_patches_are_the_squares_symmetries_of_the_originals() -> None:
+    rng = np.random.default_rng(0)
+    patches = torch.from_numpy(rng.integers(0, 255, (200, 6, 6, 3), dtype=np.uint8))
+    out = augment_patches(patches, np.random.default_rng(1))
+    assert out.shape == patches.shape and out.dtype == patches.dtype
+    seen = set()
+    for p, q in zip(patches, out, strict=True):
+        images = [torch.rot90(p, k, dims=(0, 1)) for k in range(4)]
+        images += [torch.flip(x, dims=(1,)) for x in images]
+        match = [i for i, x in enumerate(images) if torch.equal(x, q)]
+        assert match, "every output is a turn or mirror image of its input"
+        seen.add(match[0])
+    assert seen == set(range(8))
