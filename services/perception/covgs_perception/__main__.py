@@ -81,7 +81,6 @@ def main(argv: list[str] | None = None, prog: str = "covgs perception") -> int:
     except ValueError as e:
         p.error(str(e))
 
-
     node = Node("perception", SessionArgs.from_namespace(ns))
     cameras = [c for c in ns.cameras.split(",") if c] or describe_cameras(node)
     svc = PerceptionService(

@@ -76,8 +76,8 @@ class ModelConfig:
     # head's two ends are rarely both among the top 24 (LL validation: 24% -> 28% of frames)
     run_lines: int = 32
     # graphs encoded per constraint, those of the best part-score sums (None: every pairing of
-    # the pruned parts, up to 32 x 32). Validation Acc was the same with 128 within 1.6 points,
-    # and within 0.7 even with 32: the encoder's cost is per instance
+    # the pruned parts, up to 32 x 32). Validation Acc was identical in every cell with 128,
+    # and within 1.6 points even with 64 or 32: the encoder's cost is per instance
     run_instances: int | None = 128
     min_line_length: float = 12.0
     grid: tuple[int, int] | None = None  # ORB quota per tile (columns, rows); None: global
