@@ -145,7 +145,8 @@ class TrainConfig:
     # selected LL tool line was right in 13% of validation frames without, 21% with (README)
     augment_patches: bool = False  # training: each patch turned by a random multiple of 90
     # degrees and mirrored at random (the demonstrations show the hammer in fewer orientations
-    # than the robot's videos do)
+    # than the robot's videos do). Validation, seeds 0+1: PP 51.7 -> 48.4%, LL 28.1 -> 29.8%
+    # (A's PP up 8 points, B's and C's down 9): not a win, so off
     orb_fine: bool = True  # and the best corner of each half-size tile (FeatureExtractor.fine):
     # a nail-axis line then exists among the features of 96-100% of robot frames, 24-52% without
     checkpoint_every: int = 100
