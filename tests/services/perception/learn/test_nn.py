@@ -103,13 +103,21 @@ def test_motion_is_a_node_input_only_when_asked_for() -> None:
                                without.node_inputs(patches, bits, coords, fast)[0])
 
 
-def test_a_kept_instances_parts_pair_with_every_part_of_the_other_role() -> None:
+def _line_function() -> tuple[TaskFunction, torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray]:
+    """An untrained line-to-line function and its node inputs on 40 random features:
+    (function, h0, node scores, coords, xy)."""
     torch.manual_seed(0)
     fn = TaskFunction("line_to_line").eval()
     patches, bits, coords, xy = _inputs(40, seed=4)
-    sizes = PruneSizes(nodes=6, lines=5, min_line_length=10.0)
     with torch.no_grad():
         h0, ns = fn.node_inputs(patches, bits, coords)
+    return fn, h0, ns, coords, xy
+
+
+def test_a_kept_instances_parts_pair_with_every_part_of_the_other_role() -> None:
+    fn, h0, ns, coords, xy = _line_function()
+    sizes = PruneSizes(nodes=6, lines=5, min_line_length=10.0)
+    with torch.no_grad():
         plain = fn.candidates(h0, coords, ns, xy, sizes)
         worst = np.argsort(ns[:, 0].numpy())[:2]  # the tool line no prune would keep
         target = plain.inst[0, 2:]
@@ -180,12 +188,9 @@ def test_line_roles_prune_to_their_own_number_of_nodes() -> None:
 
 
 def test_the_instance_prune_keeps_the_best_part_sums_and_the_kept_instance() -> None:
-    torch.manual_seed(0)
-    fn = TaskFunction("line_to_line").eval()
-    patches, bits, coords, xy = _inputs(40, seed=4)
+    fn, h0, ns, coords, xy = _line_function()
     sizes = PruneSizes(nodes=8, lines=6, min_line_length=10.0)
     with torch.no_grad():
-        h0, ns = fn.node_inputs(patches, bits, coords)
         every = fn.candidates(h0, coords, ns, xy, sizes)
         assert len(every.inst) > 20
         few = fn.candidates(h0, coords, ns, xy, dataclasses.replace(sizes, instances=10))
