@@ -115,6 +115,16 @@ def lines_among(nodes: np.ndarray, xy: np.ndarray, min_length: float) -> np.ndar
     return np.stack([a[keep], b[keep]], axis=-1)
 
 
+def shared_roles(inst: np.ndarray, other: np.ndarray, groups: tuple[tuple[int, ...], ...]
+                 ) -> np.ndarray:
+    """Which roles' parts (tool, target) each instance shares with ``other``: the same nodes in
+    the role's slots (lines compared as listed, both in index order).
+
+    Shapes: inst (K, k), other (k,) -> (K, roles) bool.
+    """
+    return np.stack([(inst[:, list(g)] == other[list(g)]).all(axis=1) for g in groups], axis=1)
+
+
 def line_pairs(tool_lines: np.ndarray, target_lines: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """LL instances: tool line x target line, sharing no feature.
 

@@ -109,7 +109,7 @@ def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
         if key == "run_instances" and value in (None, "none", "None"):
             new.run_instances = None
             continue
-        kind = float if key in ("min_line_length", "stick", "stick_radius", "stick_moved") else int
+        kind = type(getattr(ModelConfig(), key))  # run_instances' default is an int too
         try:
             v = kind(value)
         except (TypeError, ValueError):
@@ -357,7 +357,7 @@ class TaskModel:
             groups = fn.struct.groups
             if followed is not None:
                 follow, pick = followed
-                shared = _shared_roles(cand.inst, follow, groups).astype(np.float32)
+                shared = graphs.shared_roles(cand.inst, follow, groups).astype(np.float32)
                 # the tool's part (role 0) holds only once it has been seen to move
                 if pick.moved[list(groups[0])].max() \
                         < self.cfg.stick_moved * _px_scale(feats):
@@ -408,13 +408,6 @@ class TaskModel:
         torch.save(blob, tmp)
         tmp.replace(path)
         return path
-
-
-def _shared_roles(inst: np.ndarray, follow: np.ndarray, groups: tuple[tuple[int, ...], ...]
-                  ) -> np.ndarray:
-    """Which roles' parts (tool, target) each instance (K, k) shares with ``follow`` (k,).
-    -> (K, roles) bool."""
-    return np.stack([(inst[:, list(g)] == follow[list(g)]).all(axis=1) for g in groups], axis=1)
 
 
 def _next_pick(xy: np.ndarray, inst: np.ndarray, followed: tuple[np.ndarray, _Pick] | None,

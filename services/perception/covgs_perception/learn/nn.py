@@ -366,21 +366,13 @@ class TaskFunction(nn.Module):
         if sizes.instances is not None and len(inst) > sizes.instances:
             chosen = _top(part.detach().cpu().numpy(), sizes.instances)
             if keep is not None:  # the held parts keep every pairing (the followed choice)
-                canon, own = self._canonical(inst), self._canonical(np.asarray(keep)[None])[0]
-                shares = np.zeros(len(inst), bool)
-                for g in self.struct.groups:
-                    shares |= (canon[:, list(g)] == own[list(g)]).all(axis=1)
+                held = np.asarray(keep, np.int64).copy()
+                for g in self.struct.groups:  # as the pruning lists lines: in index order
+                    held[list(g)] = np.sort(held[list(g)])
+                shares = graphs.shared_roles(inst, held, self.struct.groups).any(axis=1)
                 chosen = np.union1d(chosen, np.nonzero(shares)[0])
             inst, part = inst[chosen], part[torch.as_tensor(chosen)]
         return Candidates(inst, part)
-
-    def _canonical(self, inst: np.ndarray) -> np.ndarray:
-        """Instances (K, k) with each line's two nodes in index order (as the pruning lists them)."""
-        out = inst.copy()
-        for g in self.struct.groups:
-            if len(g) == 2:
-                out[:, list(g)] = np.sort(inst[:, list(g)], axis=1)
-        return out
 
     def exhaustive(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
                    xy: np.ndarray, min_line_length: float, image: torch.Tensor | None = None
