@@ -70,6 +70,11 @@ class MiningConfig:
     # it is not enough: a 12 px line with both ends within 4 px of it can be 33 deg off)
     tool_min_speed: float = 0.0  # tool labels only on features moving at least this fast
     # (px per MOTION_DT in a 640 x 480 view, as the motion input sees it; 0: every speed)
+    tool_spread_px: float = 0.0  # PP tool labels also on the features this near a labelled
+    # one that move with it (within tool_spread_motion_px over t -> t + Delta); 0: off. The
+    # face shows several features, and only those tracked to the end are labelled; the rest
+    # would be negatives of the same physical point (hammer B: 13% of its face labelled)
+    tool_spread_motion_px: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("move_px", "static_px", "goal_px", "tool_px", "axis_px", "axis_len_px",
@@ -78,8 +83,9 @@ class MiningConfig:
                 raise ValueError(f"MiningConfig.{name} must be positive")
         if not 0.0 <= self.axis_from < self.axis_until <= 1.0:
             raise ValueError("MiningConfig needs 0 <= axis_from < axis_until <= 1")
-        if self.tool_min_speed < 0:
-            raise ValueError("MiningConfig.tool_min_speed must be >= 0")
+        for name in ("tool_min_speed", "tool_spread_px", "tool_spread_motion_px"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"MiningConfig.{name} must be >= 0")
         if self.top_pairs < 1 or self.cell_px < 1 or self.angle_bins < 8:
             raise ValueError("MiningConfig.top_pairs, cell_px >= 1 and angle_bins >= 8")
 
@@ -93,7 +99,8 @@ class MiningConfig:
 
 
 PIXEL_FIELDS = ("move_px", "goal_px", "tool_px", "tool_slack_px", "axis_px", "target_axis_px",
-                "axis_len_px", "target_len_px", "rigid_px", "rigid_match_px")
+                "axis_len_px", "target_len_px", "rigid_px", "rigid_match_px", "tool_spread_px",
+                "tool_spread_motion_px")
 
 
 def scale_for(size: tuple[int, int]) -> float:
@@ -290,6 +297,22 @@ def _speed(v: PreparedVideo, t: int) -> np.ndarray:
     return d * (MOTION_DT / v.dt_next) / scale_for(v.size)
 
 
+def _spread(v: PreparedVideo, t: int, tool: np.ndarray, cfg: MiningConfig) -> np.ndarray:
+    """``tool`` and the features of frame ``t`` within ``tool_spread_px`` of one of them whose
+    motion to ``t + Delta`` is within ``tool_spread_motion_px`` of that one's (the same rigid
+    part; a feature whose track to the next frame is lost does not join). -> sorted indices."""
+    n = int(v.count[t])
+    xy = v.xy[t, :n].astype(np.float64)
+    disp = np.where(v.ok_next[t, :n, None], v.xy_next[t, :n] - v.xy[t, :n], np.nan)
+    near = np.linalg.norm(xy[:, None] - xy[tool][None], axis=-1) <= cfg.tool_spread_px
+    with np.errstate(invalid="ignore"):
+        along = np.linalg.norm(disp[:, None] - disp[tool][None], axis=-1) \
+            <= cfg.tool_spread_motion_px
+    joined = (near & along).any(axis=1)
+    joined[tool] = True
+    return np.where(joined)[0].astype(np.int64)
+
+
 def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
                  cfg: MiningConfig | None = None) -> FrameLabels:
     """The features of frame ``t`` that the demonstration says are the task's (module doc):
@@ -320,6 +343,8 @@ def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
     if cfg.tool_min_speed > 0:
         fast = _speed(v, t) >= cfg.tool_min_speed
         tool, on_tool = tool[fast[tool]], on_tool[fast[on_tool]]
+    if cfg.tool_spread_px > 0 and len(tool):
+        tool = _spread(v, t, tool, cfg)
     tl = _pairs(on_tool, xf, min_line_length)
     if len(tl):  # the line itself ends parallel to the axis, not just its two points near it
         d = xf[tl[:, 1]] - xf[tl[:, 0]]

@@ -120,6 +120,9 @@ class TrainConfig:
     mine: int = 24  # order steps: candidates added per frame from the demonstration's signals
     train_until: float = 0.8  # order steps use frames in this first share of each video
     grad_clip: float = 5.0
+    clip_each: bool = True  # clip each constraint's gradient norm on its own (train._clip).
+    # Validation, two seed pairs with the label_* defaults below: LL 27.4 -> 36.0% and 30.3
+    # -> 27.8%, PP 54.8 -> 53.3% and 55.4 -> 54.4%
     targets: str = "agreement"  # what the order steps' cross-entropy is trained towards:
     # "agreement" the answer the demonstrations agree on (learn.mining), "per_frame" the
     # softmax of each frame's own instance costs (objectives.order_loss)
@@ -134,6 +137,13 @@ class TrainConfig:
     label_min_speed: float = 1.0  # agreement: tool labels only where the tool moves this
     # fast (px per 0.1 s in 640 x 480, MiningConfig.tool_min_speed; 0: at any speed). The
     # PP tool labels were 84% right at any speed, 99% with 1.0 (README)
+    label_spread_px: float = 8.0  # agreement: PP tool labels also on the features this near
+    # a labelled one that move with it (MiningConfig.tool_spread_px, given for 640 x 480; 0:
+    # off). On the demonstrations' truth: 1.5-3.3x as many of the face's features labelled,
+    # 95-99% of them right (README)
+    label_axis_len_px: float = 60.0  # agreement: how far up the goal axis the LL tool labels
+    # reach (MiningConfig.axis_len_px, given for 640 x 480): about a head's length. With 120,
+    # A's tool-line labels were 36% right and C's 62%; with 60, 96% and 93% (README)
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
@@ -195,6 +205,8 @@ class TrainConfig:
         need(isinstance(self.prep_workers, int) and self.prep_workers >= 1, "prep_workers",
              "must be an integer >= 1")
         need(self.label_min_speed >= 0, "label_min_speed", "must be >= 0")
+        need(self.label_spread_px >= 0, "label_spread_px", "must be >= 0")
+        need(self.label_axis_len_px > 0, "label_axis_len_px", "must be positive")
         need(self.mining_scale is None or self.mining_scale > 0, "mining_scale",
              "must be None or positive")
         need(isinstance(self.pos_per_role, int) and self.pos_per_role >= 1, "pos_per_role",
@@ -583,7 +595,10 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     if config.targets == "agreement":
         f = (config.mining_scale if config.mining_scale is not None
              else mining.scale_for(videos[0].size))
-        mcfg_px = dataclasses.replace(mcfg_px.scaled(f), tool_min_speed=config.label_min_speed)
+        mcfg_px = dataclasses.replace(
+            mining.MiningConfig(tool_spread_px=config.label_spread_px,
+                                axis_len_px=config.label_axis_len_px).scaled(f),
+            tool_min_speed=config.label_min_speed)
         goals = mining.find_goals(videos, mcfg_px)
         for cam, g in goals.items():
             _log(cb, f"demonstrations agree on camera {cam}: goal point "
@@ -913,11 +928,22 @@ def _order_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: T
     if loss.requires_grad:  # else every frame of the batch was uninformative
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(fns.parameters(), config.grad_clip)
+        _clip(fns, config)
         opt.step()
     out = {f"loss/{k}": float(np.mean(v)) for k, v in acc.items()}
     out["loss/order_total"] = float(loss.detach())
     return out
+
+
+def _clip(fns: torch.nn.ModuleList, config: TrainConfig) -> None:
+    """Gradient norm clipping, of each constraint's function on its own with
+    ``clip_each``: the functions share no parameters, and one norm over all of them lets a
+    large gradient of one constraint shrink the other's step."""
+    if config.clip_each:
+        for fn in fns:
+            torch.nn.utils.clip_grad_norm_(fn.parameters(), config.grad_clip)
+    else:
+        torch.nn.utils.clip_grad_norm_(fns.parameters(), config.grad_clip)
 
 
 def _sim_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: TrainConfig,
@@ -955,7 +981,7 @@ def _sim_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: Tra
     if loss.requires_grad:
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(fns.parameters(), config.grad_clip)
+        _clip(fns, config)
         opt.step()
     return {f"loss/{k}": float(np.mean(v)) for k, v in acc.items()}
 

@@ -98,3 +98,36 @@ def test_target_lines_run_along_the_axis(videos: list[data.PreparedVideo]) -> No
                 cos = np.abs(d @ u) / np.linalg.norm(d, axis=1)
                 assert (cos >= np.cos(np.radians(mining.MiningConfig().parallel_deg)) - 1e-9).all()
     assert fewer > 0  # near the axis but across it: what the check removes
+
+
+def test_tool_labels_spread_to_features_moving_with_them(
+        videos: list[data.PreparedVideo]) -> None:
+    goals = mining.find_goals(videos)
+    spread = mining.MiningConfig(tool_spread_px=3.0, tool_spread_motion_px=1.0)  # 320 x 240
+    ds = {i: SynthDataset(h, 3, length=32, seed=i) for i, h in enumerate("AB")}
+    grown = 0
+    hits: dict[str, list[bool]] = {"base": [], "spread": []}
+    for v in videos:
+        truths = [f.truth for f in ds[v.dataset].frames(v.episode)]
+        K = ds[v.dataset].cameras[0].K
+        for t in range(int(0.8 * v.n_frames)):
+            base = mining.frame_labels(v, t, goals[v.camera], 12.0)
+            more = mining.frame_labels(v, t, goals[v.camera], 12.0, spread)
+            assert set(base.tool.tolist()) <= set(more.tool.tolist())
+            np.testing.assert_array_equal(more.target, base.target)  # only the tool's side
+            new = np.setdiff1d(more.tool, base.tool)
+            grown += len(new)
+            xy, nxt = v.xy[t], v.xy_next[t]
+            for i in new:  # each one near a labelled feature and moving with it
+                near = np.linalg.norm(xy[base.tool] - xy[i], axis=1) <= 3.0
+                along = np.linalg.norm((nxt[base.tool] - xy[base.tool]) - (nxt[i] - xy[i]),
+                                       axis=1) <= 1.0
+                assert v.ok_next[t, i] and (near & along).any()
+            for key, lab in (("base", base), ("spread", more)):
+                hits[key] += [evaluate.point_ok(xy[i], truths[int(v.frame[t])], "cam0", K,
+                                                "hammer.face_center") for i in lab.tool]
+    assert grown > 0
+    rate = {k: float(np.mean(h)) for k, h in hits.items()}
+    assert rate["spread"] >= rate["base"] - 0.1, rate  # as right, nearly, with more of them
+    with pytest.raises(ValueError, match="tool_spread_px"):
+        mining.MiningConfig(tool_spread_px=-1.0)

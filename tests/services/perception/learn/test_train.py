@@ -13,6 +13,7 @@ from covgs_perception.learn.train import (
     TrainCallbacks,
     TrainConfig,
     TrainingStopped,
+    _clip,
     augment_patches,
     train,
 )
@@ -177,3 +178,25 @@ def test_augmented_patches_are_the_squares_symmetries_of_the_originals() -> None
         assert match, "every output is a turn or mirror image of its input"
         seen.add(match[0])
     assert seen == set(range(8))
+
+
+def test_clip_each_bounds_each_constraints_gradient_on_its_own() -> None:
+    def functions() -> torch.nn.ModuleList:
+        fns = torch.nn.ModuleList([torch.nn.Linear(4, 1), torch.nn.Linear(4, 1)])
+        for fn, scale in zip(fns, (100.0, 0.1), strict=True):  # one large gradient, one small
+            for p in fn.parameters():
+                p.grad = torch.full_like(p, scale)
+        return fns
+
+    def norm(fn: torch.nn.Module) -> float:
+        grads = [p.grad.norm() for p in fn.parameters() if p.grad is not None]
+        return float(torch.linalg.vector_norm(torch.stack(grads)))
+
+    small = norm(functions()[1])
+    joint, each = functions(), functions()
+    _clip(joint, TrainConfig(grad_clip=5.0, clip_each=False))
+    _clip(each, TrainConfig(grad_clip=5.0, clip_each=True))
+    assert norm(each[0]) == pytest.approx(5.0, rel=1e-4)
+    assert norm(each[1]) == pytest.approx(small)  # under the bound: its step is its own
+    assert np.hypot(norm(joint[0]), norm(joint[1])) == pytest.approx(5.0, rel=1e-4)
+    assert norm(joint[1]) < 0.05 * small  # the joint norm shrinks the small one's step too
