@@ -57,7 +57,8 @@ def bench_selection(model: TaskModel, image: np.ndarray, ns: list[int], repeats:
                     ) -> dict[str, Any]:
     rows = []
     for n in ns:
-        base = FeatureExtractor(n, model.cfg.patch_size, fast_threshold=5, oversample=2.0)
+        base = FeatureExtractor(n, model.cfg.patch_size, fast_threshold=5, oversample=2.0,
+                                context=model.cfg.context)
 
         def ext(img: np.ndarray, base: FeatureExtractor = base) -> Features:
             feats = base(img)

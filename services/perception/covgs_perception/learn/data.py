@@ -13,7 +13,8 @@ physical points, found by tracking. No ground truth enters: only pixels and fram
 Shapes of a :class:`PreparedVideo` with T kept frames and at most n keypoints per frame:
     xy, xy_next, xy_final (T, n, 2) float32; ok_next, ok_final (T, n) bool (still tracked);
     count (T,) int; desc (T, n, 32) uint8;
-    patches (T, n, P, P, 3) uint8; frame (T,) int (index in the video);
+    patches (T, n, P, P, 3) uint8 (6 channels with a context patch); frame (T,) int (index in
+    the video);
     line_images (T, H / 2, W / 2, 3) uint8 or None (:func:`~covgs_perception.learn.features.line_image`
     of each kept frame, with ``PrepConfig.line_images``; cached in a file of its own, so that
     turning them on reuses the rest of the cache)
@@ -83,11 +84,13 @@ class PrepConfig:
     grid: tuple[int, int] | None = None
     fine_grid: bool = False
     line_images: bool = False  # also the kept frames' line images (not part of the key)
+    context: int = 0  # patches also carry the context patch (FeatureExtractor.context)
 
     def key(self) -> str:
         g = f"-g{self.grid[0]}x{self.grid[1]}{'f' if self.fine_grid else ''}" if self.grid else ""
-        return (f"v{PREP_VERSION}-n{self.max_keypoints}-p{self.patch_size}-s{self.frame_stride}"
-                f"-d{self.track_delta}{g}")
+        c = f"-c{self.context}" if self.context else ""
+        return (f"v{PREP_VERSION}-n{self.max_keypoints}-p{self.patch_size}{c}"
+                f"-s{self.frame_stride}-d{self.track_delta}{g}")
 
 
 @dataclass
@@ -122,11 +125,11 @@ def prepare_video(images: list[np.ndarray], cfg: PrepConfig, extractor: FeatureE
     keep = list(range(0, n_all, cfg.frame_stride))
     if keep[-1] != n_all - 1:
         keep.append(n_all - 1)  # the last frame is where the demonstration ends
-    n, p = extractor.capacity, cfg.patch_size
+    n, p, ch = extractor.capacity, cfg.patch_size, extractor.channels
     T = len(keep)
     out: dict[str, np.ndarray] = {
         "xy": np.zeros((T, n, 2), np.float32), "count": np.zeros(T, np.int64),
-        "desc": np.zeros((T, n, 32), np.uint8), "patches": np.zeros((T, n, p, p, 3), np.uint8),
+        "desc": np.zeros((T, n, 32), np.uint8), "patches": np.zeros((T, n, p, p, ch), np.uint8),
         "frame": np.array(keep, np.int64),
     }
     for ti, f in enumerate(keep):
@@ -364,7 +367,7 @@ def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
     folder = _cache_folder(opened, cfg, cache_dir)
     folder.mkdir(parents=True, exist_ok=True)
     extractor = FeatureExtractor(cfg.max_keypoints, cfg.patch_size, grid=cfg.grid,
-                                 fine=cfg.fine_grid)
+                                 fine=cfg.fine_grid, context=cfg.context)
     cams = [c.name for c in opened.ds.cameras]
     size_of = {c.name: (int(c.width), int(c.height)) for c in opened.ds.cameras}
     videos: list[PreparedVideo] = []

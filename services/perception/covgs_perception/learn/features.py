@@ -7,7 +7,9 @@ by a learnable CNN, and the 256-bit ORB descriptor) and its pixel coordinates ``
 Shapes:
     xy      (N, 2) float32 pixels
     desc    (N, 32) uint8, the ORB descriptor bytes (256 bits)
-    patches (N, P, P, 3) uint8 RGB, centred on the keypoint (border pixels replicated)
+    patches (N, P, P, 3) uint8 RGB, centred on the keypoint (border pixels replicated); with a
+            context scale c > 0, (N, P, P, 6): the patch, then the c P x c P square around
+            it at 1 / c resolution (:func:`extract_context`)
     motion  (N,) float32, :func:`motion_feature` of each keypoint (0 without a previous image)
     line_image (H / 2, W / 2, 3) uint8, :func:`line_image` (for scorers that read along lines)
 """
@@ -64,13 +66,17 @@ class FeatureExtractor:
 
     def __init__(self, max_keypoints: int = 200, patch_size: int = 16, fast_threshold: int = 12,
                  oversample: float = 1.5, grid: tuple[int, int] | None = None,
-                 fine: bool = False) -> None:
+                 fine: bool = False, context: int = 0) -> None:
         if max_keypoints < 2:
             raise ValueError("max_keypoints must be at least 2")
         if patch_size < 4 or patch_size % 2:
             raise ValueError("patch_size must be even and at least 4")
+        if context < 0 or context == 1:
+            raise ValueError("context must be 0 (off) or a scale >= 2")
         self.max_keypoints = max_keypoints
         self.patch_size = patch_size
+        self.context = int(context)
+        self.channels = 6 if self.context else 3
         self.grid = grid
         # fine: also the strongest corner of every tile of the grid halved, when not already
         # taken. A tile's quota goes to its strongest corners, which crowd around one structure
@@ -101,7 +107,8 @@ class FeatureExtractor:
         h, w = gray.shape
         if desc is None or not kps:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8),
-                            np.zeros((0, self.patch_size, self.patch_size, 3), np.uint8), (w, h))
+                            np.zeros((0, self.patch_size, self.patch_size, self.channels),
+                                     np.uint8), (w, h))
         resp = np.array([k.response for k in kps], np.float32)
         if self.grid is None:
             order = np.argsort(-resp, kind="stable")[: self.max_keypoints]
@@ -114,7 +121,11 @@ class FeatureExtractor:
                 extra = extra[~np.isin(extra, order)][: self.capacity - len(order)]
                 order = np.concatenate([order, extra])
         xy = np.array([kps[i].pt for i in order], np.float32).reshape(-1, 2)
-        return Features(xy, desc[order], extract_patches(img, xy, self.patch_size), (w, h))
+        patches = extract_patches(img, xy, self.patch_size)
+        if self.context:
+            ctx = extract_context(img, xy, self.patch_size, self.context)
+            patches = np.ascontiguousarray(np.concatenate([patches, ctx], axis=-1))
+        return Features(xy, desc[order], patches, (w, h))
 
 
 def grid_order(xy: np.ndarray, resp: np.ndarray, size: tuple[int, int], grid: tuple[int, int],
@@ -156,6 +167,22 @@ def extract_patches(image: np.ndarray, xy: np.ndarray, size: int) -> np.ndarray:
     rows = (cv[:, None] + half + off[None, :])[:, :, None]
     cols = (cu[:, None] + half + off[None, :])[:, None, :]
     return np.ascontiguousarray(pad[rows, cols])
+
+
+def extract_context(image: np.ndarray, xy: np.ndarray, size: int, scale: int) -> np.ndarray:
+    """What lies around each keypoint: the ``scale * size`` square centred on it, area-averaged
+    down to ``size x size`` (from the image at ``1 / scale`` resolution).
+
+    A 16 px patch at the bottom rim of a hammer's head looks like the top rim; which end the
+    handle is nearer, and so which one strikes, shows only at a few times that width.
+
+    Shapes: image (H, W, C), xy (N, 2) pixels -> (N, size, size, C).
+    """
+    h, w = image.shape[:2]
+    small = cv2.resize(np.ascontiguousarray(image), (max(1, w // scale), max(1, h // scale)),
+                       interpolation=cv2.INTER_AREA)
+    # pixel centres: x in the image is (x + 0.5) / scale - 0.5 in the small one
+    return extract_patches(small, (np.asarray(xy, np.float32) + 0.5) / scale - 0.5, size)
 
 
 def line_image(image_rgb: np.ndarray) -> np.ndarray:

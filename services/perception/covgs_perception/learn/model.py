@@ -68,6 +68,10 @@ class ModelConfig:
     z_dim: int = 16
     mp_steps: int = 2
     patch_size: int = 16
+    context: int = 0  # a node input: the context patch, the square this many times the patch's
+    # width around the keypoint at 1 / context resolution (0: none; FeatureExtractor)
+    context_pool: int = 1  # the node encoder averages the context patch over this many pixels
+    # square before its CNN (nn.NodeEncoder)
     use_desc: bool = True
     use_coords: bool = True
     run_keypoints: int = 200
@@ -175,7 +179,8 @@ def build_functions(task: TaskSpec, cfg: ModelConfig, members: int = 1) -> torch
     """One task function per constraint (an :class:`EnsembleFunction` of ``members``)."""
     def one(kind: str) -> TaskFunction:
         return TaskFunction(kind, cfg.hidden, cfg.z_dim, cfg.mp_steps, cfg.use_desc,
-                            cfg.use_coords, cfg.use_motion, cfg.line_pixels)
+                            cfg.use_coords, cfg.use_motion, cfg.line_pixels, cfg.context > 0,
+                            cfg.context_pool)
 
     if members < 1:
         raise ValueError("members must be >= 1")
@@ -252,7 +257,8 @@ class TaskModel:
     def _new_extractor(self) -> FeatureExtractor:
         cfg = self.cfg
         return FeatureExtractor(cfg.run_keypoints, cfg.patch_size,
-                                grid=tuple(cfg.grid) if cfg.grid else None, fine=cfg.fine_grid)
+                                grid=tuple(cfg.grid) if cfg.grid else None, fine=cfg.fine_grid,
+                                context=cfg.context)
 
     @property
     def keeps_history(self) -> bool:

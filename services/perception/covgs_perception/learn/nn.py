@@ -26,39 +26,73 @@ from covgs_perception.learn import graphs
 from covgs_perception.learn.graphs import GraphStructure
 
 
+def _patch_cnn() -> nn.Sequential:
+    """(N, 3, P, P) -> (N, 32, P / 4, P / 4)."""
+    return nn.Sequential(
+        nn.Conv2d(3, 16, 3, stride=2, padding=1), nn.ReLU(),
+        nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
+        nn.Conv2d(32, 32, 3, stride=1, padding=1), nn.ReLU(),
+    )
+
+
+def _channels_last(patches: torch.Tensor, pool: int = 1) -> torch.Tensor:
+    """(N, P, P, C) uint8 -> (N, C, P / pool, P / pool) float in [-0.5, 0.5], each output pixel
+    the mean of a ``pool x pool`` square, stored channels-last: the CPU convolutions run
+    1.2-1.7x faster on that layout than on a strided slice or NCHW (torch's pooling layers
+    are slow on it, hence the reshape)."""
+    x = patches.float()
+    if pool > 1:
+        n, h, w, c = x.shape
+        x = x.reshape(n, h // pool, pool, w // pool, pool, c).mean(dim=(2, 4))
+    return x.contiguous().permute(0, 3, 1, 2) / 255.0 - 0.5
+
+
 class NodeEncoder(nn.Module):
     """Node inputs from the feature's patch, ORB descriptor, coordinates and motion.
 
     .. math::
-        h^0_i = \\mathrm{MLP}\\big([\\,\\mathrm{CNN}(P_i);\\; W_d\\, x^{orb}_i;\\; y_i;\\; m_i\\,]\\big)
+        h^0_i = \\mathrm{MLP}\\big([\\,\\mathrm{CNN}(P_i);\\; \\mathrm{CNN}_c(C_i);\\;
+        W_d\\, x^{orb}_i;\\; y_i;\\; m_i\\,]\\big)
 
-    with ``P_i`` the RGB patch (scaled to [-0.5, 0.5]), ``x^orb`` the 256 descriptor bits in
-    {-1, 1}, ``y_i`` the coordinates normalised to [-1, 1] and ``m_i`` how fast the feature
-    moves (:func:`covgs_perception.learn.features.motion_feature`, with ``use_motion``).
+    with ``P_i`` the RGB patch (scaled to [-0.5, 0.5]), ``C_i`` the context patch (with
+    ``context``: the square a few times wider around the keypoint at lower resolution,
+    :func:`covgs_perception.learn.features.extract_context`), ``x^orb`` the 256 descriptor
+    bits in {-1, 1}, ``y_i`` the coordinates normalised to [-1, 1] and ``m_i`` how fast the
+    feature moves (:func:`covgs_perception.learn.features.motion_feature`, with
+    ``use_motion``). Both CNNs are pooled by mean and max over their maps. ``context_pool``
+    averages the context patch over that many pixels square first: its job is the coarse
+    layout around the feature, and the CNN's cost falls with the square of it.
 
     Shapes:
-        patches (N, P, P, 3) uint8, bits (N, 256), coords (N, 2), motion (N,) -> (N, H)
+        patches (N, P, P, 3) uint8 ((N, P, P, 6) with ``context``: the patch, then the context
+        patch), bits (N, 256), coords (N, 2), motion (N,) -> (N, H)
     """
 
     def __init__(self, hidden: int, use_desc: bool = True, use_coords: bool = True,
-                 use_motion: bool = False) -> None:
+                 use_motion: bool = False, context: bool = False, context_pool: int = 1) -> None:
         super().__init__()
         self.use_desc, self.use_coords, self.use_motion = use_desc, use_coords, use_motion
-        self.cnn = nn.Sequential(
-            nn.Conv2d(3, 16, 3, stride=2, padding=1), nn.ReLU(),
-            nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
-            nn.Conv2d(32, 32, 3, stride=1, padding=1), nn.ReLU(),
-        )
+        self.cnn = _patch_cnn()
+        self.context_pool = int(context_pool)
+        self.context_cnn = _patch_cnn() if context else None
         self.desc = nn.Linear(256, 32) if use_desc else None
-        width = 32 + 32 + (32 if use_desc else 0) + (2 if use_coords else 0) + int(use_motion)
+        width = (64 * (2 if context else 1) + (32 if use_desc else 0) + (2 if use_coords else 0)
+                 + int(use_motion))
         self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
 
     def forward(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor,
                 motion: torch.Tensor | None = None) -> torch.Tensor:
-        x = patches.permute(0, 3, 1, 2).float() / 255.0 - 0.5
-        f = self.cnn(x)
+        channels = 6 if self.context_cnn is not None else 3
+        if patches.shape[-1] != channels:
+            raise ValueError(f"this node encoder wants patches with {channels} channels, got "
+                             f"{tuple(patches.shape)} (a model with a context patch needs "
+                             "features extracted with one, and the other way round)")
+        f = self.cnn(_channels_last(patches[..., :3]))
         # mean keeps the patch's overall colour, max its strongest local structure
         parts = [f.mean(dim=(2, 3)), f.amax(dim=(2, 3))]
+        if self.context_cnn is not None:
+            g = self.context_cnn(_channels_last(patches[..., 3:], self.context_pool))
+            parts += [g.mean(dim=(2, 3)), g.amax(dim=(2, 3))]
         if self.desc is not None:
             parts.append(self.desc(bits))
         if self.use_coords:
@@ -291,17 +325,17 @@ class TaskFunction(nn.Module):
     """T_k = (E_k, U_k) for one constraint, with its node encoder and part scorers.
 
     Shapes (one image):
-        patches (N, P, P, 3) uint8, bits (N, 256), coords (N, 2) normalised, xy (N, 2) pixels,
-        motion (N,)
+        patches (N, P, P, 3) uint8 ((N, P, P, 6) with ``context``), bits (N, 256), coords
+        (N, 2) normalised, xy (N, 2) pixels, motion (N,)
     """
 
     def __init__(self, kind: str, hidden: int = 32, z_dim: int = 16, steps: int = 2,
                  use_desc: bool = True, use_coords: bool = True, use_motion: bool = False,
-                 line_pixels: bool = False) -> None:
+                 line_pixels: bool = False, context: bool = False, context_pool: int = 1) -> None:
         super().__init__()
         self.kind = kind
         self.struct = graphs.structure(kind)
-        self.nodes = NodeEncoder(hidden, use_desc, use_coords, use_motion)
+        self.nodes = NodeEncoder(hidden, use_desc, use_coords, use_motion, context, context_pool)
         self.node_head = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 2))
         has_lines = any(len(g) == 2 for g in self.struct.groups)
         self.line_head: nn.Module | None = (LineScorer(hidden, line_pixels) if has_lines

@@ -92,6 +92,10 @@ class TrainConfig:
     sim_batch_frames: int = 8  # similarity steps: frames per step, across objects
     max_keypoints: int = 800  # per training frame
     patch_size: int = 16
+    context: int = 3  # a node input: the 48 px square around each feature at 1 / 3 resolution
+    # (ModelConfig.context; 0: off): where the handle is tells the striking end of a head from
+    # the other. Validation, seeds 0+1: PP 53.3 -> 62.5%, LL 36.0 -> 36.6% (README)
+    context_pool: int = 2  # ModelConfig.context_pool: its CNN sees it at 1 / 6 resolution
     frame_stride: int = 4  # every 4th frame: 5 per second of a 20 fps demonstration
     track_delta: int = 2
     hidden: int = 32
@@ -128,8 +132,10 @@ class TrainConfig:
     # softmax of each frame's own instance costs (objectives.order_loss)
     lambda_node: float = 1.0  # agreement: the node and line scorers' own cross-entropy
     pos_per_role: int = 8  # agreement: positive parts per role added to a frame's candidates
-    train_keypoints: int = 0  # agreement: features of a frame per order step (0: all; a
-    # subset of 320 runs 1.7x faster, but its runs vary more with the seed)
+    train_keypoints: int = 640  # agreement: features of a frame per order step, every
+    # labelled one and a random rest (0: all, about 1000). With the context patch, all of them
+    # took 16.6 min from an empty cache; 640 take 1.35x less per member, validation seeds 0+1
+    # PP 62.5 -> 60.7%, LL 36.6 -> 37.4% (a subset of 320 varied more with the seed)
     prep_workers: int = 2  # processes that prepare dataset folders (1: in this process)
     ensemble: int = 2  # members trained with seeds seed, seed + 1, ...; the model is their
     # mean (EnsembleFunction): runs differ much from seed to seed, their mean less
@@ -189,6 +195,11 @@ class TrainConfig:
             need(getattr(self, name) >= 0, name, "must be >= 0")
         need(self.patch_size >= 4 and self.patch_size % 2 == 0, "patch_size",
              "must be even and >= 4")
+        need(isinstance(self.context, int) and (self.context == 0 or self.context >= 2),
+             "context", "must be 0 (off) or an integer scale >= 2")
+        need(isinstance(self.context_pool, int) and self.context_pool >= 1
+             and self.patch_size % self.context_pool == 0, "context_pool",
+             "must be an integer >= 1 that divides patch_size")
         need(self.batch_frames % 2 == 0, "batch_frames", "must be even (pairs of neighbours)")
         need(self.run_keypoints >= self.run_nodes, "run_keypoints", "must be >= run_nodes")
         need(isinstance(self.task, str) and bool(self.task), "task", "must name a task")
@@ -233,12 +244,13 @@ class TrainConfig:
             run_line_nodes=self.run_line_nodes, run_lines=self.run_lines,
             run_instances=self.run_instances, min_line_length=self.min_line_length,
             grid=self.grid_for(self.run_keypoints), fine_grid=self.orb_fine,
-            use_motion=self.use_motion, line_pixels=self.line_pixels)
+            use_motion=self.use_motion, line_pixels=self.line_pixels, context=self.context,
+            context_pool=self.context_pool)
 
     def prep_config(self) -> data.PrepConfig:
         return data.PrepConfig(self.max_keypoints, self.patch_size, self.frame_stride,
                                self.track_delta, self.grid_for(self.max_keypoints), self.orb_fine,
-                               line_images=self.line_pixels)
+                               line_images=self.line_pixels, context=self.context)
 
     def grid_for(self, n: int) -> tuple[int, int] | None:
         """``orb_grid`` coarsened so that every tile keeps at least ``GRID_QUOTA`` of ``n``

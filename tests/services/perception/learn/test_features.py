@@ -5,6 +5,7 @@ import pytest
 from covgs_perception.learn.features import (
     FeatureExtractor,
     desc_bits,
+    extract_context,
     extract_patches,
     motion_feature,
     positions_before,
@@ -33,6 +34,28 @@ def test_patches_are_centred_and_replicate_the_border() -> None:
         FeatureExtractor(patch_size=5)
     with pytest.raises(ValueError, match="uint8 RGB"):
         FeatureExtractor()(np.zeros((10, 10), np.uint8))
+
+
+def test_context_patch_sees_a_wider_square_around_the_keypoint() -> None:
+    """A bright square 8-12 px right of a keypoint lies outside its 8 px patch but inside its
+    context patch (3 x 8 = 24 px wide, at 1 / 3 resolution), on the right-hand side."""
+    img = np.zeros((60, 90, 3), np.uint8)
+    img[27:33, 54:60] = 255  # a 6 px square centred at (56.5, 29.5)
+    xy = np.array([[47.0, 29.0]], np.float32)
+    fine = extract_patches(img, xy, 8)
+    ctx = extract_context(img, xy, 8, 3)
+    assert fine.shape == ctx.shape == (1, 8, 8, 3)
+    assert fine.sum() == 0
+    cols = ctx[0, :, :, 0].sum(axis=0)
+    assert cols[:4].sum() == 0 and cols[4:].sum() > 0
+    # the square's left edge, 7 px right of the keypoint, is 2-3 context pixels right of the
+    # centre (index 4): the last column
+    assert int(np.argmax(cols)) == 7
+    f = FeatureExtractor(max_keypoints=20, patch_size=8, context=3)
+    feats = f(np.ascontiguousarray(np.repeat(np.repeat(img, 2, 0), 2, 1)))
+    assert f.channels == 6 and feats.patches.shape[1:] == (8, 8, 6)
+    with pytest.raises(ValueError, match="context"):
+        FeatureExtractor(context=1)
 
 
 def test_grid_quota_spreads_keypoints_over_tiles() -> None:

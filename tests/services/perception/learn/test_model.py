@@ -165,6 +165,21 @@ def test_an_ensemble_averages_its_members_and_survives_a_round_trip(tmp_path: Pa
         ensemble([a, _model(True, stick=0.0)])
 
 
+def test_a_model_with_a_context_patch_extracts_it_and_keeps_it_over_a_round_trip(
+        tmp_path: Path) -> None:
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+    task = load_task("hammering")
+    cfg = ModelConfig(run_keypoints=60, context=3)
+    torch.manual_seed(0)
+    m = TaskModel(task, cfg, build_functions(task, cfg))
+    assert m.features(img).patches.shape[-1] == 6
+    back = load_model(m.save(tmp_path / "ctx.pt"))
+    assert back.cfg.context == 3
+    for x, y in zip(back.select({"cam0": img}), m.select({"cam0": img}), strict=True):
+        np.testing.assert_allclose(x.pixels, y.pixels)
+        np.testing.assert_allclose(x.scores, y.scores, rtol=1e-5)
+
+
 def test_cameras_selected_in_parallel_match_one_by_one() -> None:
     frames = list(zip(range(3), SynthDataset("A", 1, cameras=2).frames(0), strict=False))
     together, apart = _model(True), _model(True)

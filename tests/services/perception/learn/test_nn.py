@@ -7,7 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from covgs_perception.learn.nn import STRIP_SAMPLES, PruneSizes, TaskFunction, sample_strips
+from covgs_perception.learn.nn import (
+    STRIP_SAMPLES,
+    PruneSizes,
+    TaskFunction,
+    _channels_last,
+    sample_strips,
+)
 
 
 def _inputs(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray]:
@@ -101,6 +107,33 @@ def test_motion_is_a_node_input_only_when_asked_for() -> None:
     without = TaskFunction("point_to_point")
     torch.testing.assert_close(without.node_inputs(patches, bits, coords, still)[0],
                                without.node_inputs(patches, bits, coords, fast)[0])
+
+
+def test_a_context_patch_is_a_node_input_only_when_asked_for() -> None:
+    torch.manual_seed(0)
+    patches, bits, coords, _ = _inputs(6)
+    g = np.random.default_rng(1)
+    ctx_a = torch.as_tensor(g.integers(0, 255, (6, 16, 16, 3)).astype(np.uint8))
+    ctx_b = torch.as_tensor(g.integers(0, 255, (6, 16, 16, 3)).astype(np.uint8))
+    with_ctx = TaskFunction("point_to_point", context=True)
+    h_a, _ = with_ctx.node_inputs(torch.cat([patches, ctx_a], -1), bits, coords)
+    h_b, _ = with_ctx.node_inputs(torch.cat([patches, ctx_b], -1), bits, coords)
+    assert h_a.shape == (6, 32) and not torch.allclose(h_a, h_b)
+    with pytest.raises(ValueError, match="6 channels"):
+        with_ctx.node_inputs(patches, bits, coords)
+    with pytest.raises(ValueError, match="3 channels"):
+        TaskFunction("point_to_point").node_inputs(torch.cat([patches, ctx_a], -1), bits, coords)
+
+
+def test_a_pooled_context_patch_is_its_squares_means_scaled_like_a_patch() -> None:
+    g = np.random.default_rng(2)
+    patches = torch.as_tensor(g.integers(0, 255, (3, 16, 16, 3)).astype(np.uint8))
+    x = _channels_last(patches, 2)
+    assert x.shape == (3, 3, 8, 8) and x.is_contiguous(memory_format=torch.channels_last)
+    block = patches[1, 4:6, 10:12, 2].float().mean() / 255.0 - 0.5
+    torch.testing.assert_close(x[1, 2, 2, 5], block)
+    torch.testing.assert_close(_channels_last(patches)[0, 1, 3, 7],
+                               patches[0, 3, 7, 1].float() / 255.0 - 0.5)
 
 
 def _line_function() -> tuple[TaskFunction, torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray]:

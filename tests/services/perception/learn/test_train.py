@@ -32,6 +32,10 @@ def test_config_validates_and_names_the_field() -> None:
         TrainConfig(batch_frames=3)
     with pytest.raises(ValueError, match="steps"):
         TrainConfig(steps=0)
+    with pytest.raises(ValueError, match="context"):
+        TrainConfig(context=1)
+    with pytest.raises(ValueError, match="context_pool"):
+        TrainConfig(context_pool=3)  # does not divide the 16 px patch
     with pytest.raises(ValueError, match="bogus, nope"):
         TrainConfig.from_dict({"bogus": 1, "nope": 2})
     c = TrainConfig.from_dict({"seed": 3, "n1": 7})
