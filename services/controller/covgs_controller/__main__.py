@@ -48,6 +48,15 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="joint speed limit (rad/s) when the robot's description gives none")
     p.add_argument("--null-gain", type=float, default=d.null_gain,
                    help="joint-limit avoidance gain in the null space")
+    p.add_argument("--probe-frames", type=int, default=d.probe_frames,
+                   help="frames held at each probe point; their median is its error")
+    p.add_argument("--gate-frames", type=int, default=d.gate_frames,
+                   help="an error component off J's prediction is replaced by it for up to this "
+                        "many frames in a row (0: no gate)")
+    p.add_argument("--gate-abs", type=float, default=d.gate_abs,
+                   help="the gate: off by more than this (normalised) ...")
+    p.add_argument("--gate-rel", type=float, default=d.gate_rel,
+                   help="... plus this times the predicted change")
     p.add_argument("--period", type=float, default=d.period, help="control period assumed until measured (s)")
     p.add_argument("--scale", type=parse_scales, default={},
                    help="per-form error divisors, e.g. point_to_point=560,parallel=1 "
@@ -74,10 +83,17 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
     cfg = UVSConfig(gain=ns.gain, tolerance=ns.tolerance, converge_frames=ns.converge_frames,
                     probe_delta=ns.probe_delta, broyden_alpha=ns.broyden_alpha, cond_max=ns.cond_max,
                     max_step=ns.max_step, max_velocity=ns.max_velocity, null_gain=ns.null_gain,
-                    period=ns.period)
+                    period=ns.period, probe_frames=ns.probe_frames, gate_frames=ns.gate_frames,
+                    gate_abs=ns.gate_abs, gate_rel=ns.gate_rel)
     if not 0 < cfg.broyden_alpha <= 1:
         print(f"{prog}: --broyden-alpha must be in (0, 1]", file=sys.stderr)
         return 2
+    for flag, value in (("--probe-frames", cfg.probe_frames - 1), ("--gate-frames", cfg.gate_frames),
+                        ("--gate-abs", cfg.gate_abs), ("--gate-rel", cfg.gate_rel)):
+        if value < 0:
+            print(f"{prog}: {flag} must be {'>= 1' if flag == '--probe-frames' else '>= 0'}",
+                  file=sys.stderr)
+            return 2
     opts = ControllerOptions(errors=ns.errors, uvs=cfg, deadline=ns.deadline, ttl=ns.ttl,
                              joints=ns.joints, scales=ns.scale, default_focal=ns.focal,
                              describe_timeout=ns.describe_timeout)

@@ -5,16 +5,24 @@ error ``E(q)`` (m,) (see :mod:`covgs_controller.scaling`). Nothing is calibrated
 controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motions.
 
 1. Exploration (phase EXPLORE). Hold still for a few frames to measure the noise level
-   ``sigma = ||std(E)||``; then, for each joint j, move to ``q0 + d e_j`` and ``q0 - d e_j``
-   (clipped to the joint limits) and take the central difference over the *measured* joint
-   positions, less what the joints probed before moved meanwhile::
+   ``sigma = ||1.4826 MAD(E)||`` (:func:`robust_sigma`); then, for each joint j, move to
+   ``q0 + d e_j`` and ``q0 - d e_j`` (clipped to the joint limits), stand there for
+   ``probe_frames`` frames, and take the central difference of their median errors over the
+   *measured* joint positions, less what the joints probed before moved meanwhile::
 
        J[:, j] = (E+ - E- - sum_{k != j} J[:, k] (q+_k - q-_k)) / (q+_j - q-_j)
 
    A probe whose change ``||E+ - E-||`` is below ``k * sqrt(2) * sigma`` is noise: it is
    rejected and repeated with ``d`` doubled (up to a cap). A joint that never moves the error
    measurably keeps a zero column.
-2. Broyden rank-1 update on every frame (phase SERVO), with the secant of the last motion::
+2. Broyden rank-1 update on every frame (phase SERVO), with the secant of the last motion,
+   after the innovation gate: a component of E further than
+   ``gate_abs + gate_rel |J dq| + 3 sigma`` from the prediction ``E_prev + J dq`` is an outlier
+   (a selection that jumped for a frame) and the prediction stands in for it, for at most
+   ``gate_frames - 1`` frames in a row (a lasting jump is believed). The bound is never under
+   ``gate_k`` robust standard deviations (1.4826 median |r|) of the last ``gate_window``
+   innovations ``r = E - E_pred``, so a source that jitters in every frame is gated only for
+   jumps beyond its jitter::
 
        J <- J + alpha * (dE - J dq) dq^T / (dq^T dq),   alpha in (0, 1]
 
@@ -116,6 +124,18 @@ def condition_number(J: np.ndarray, rank: int | None = None) -> float:
     if not np.all(np.isfinite(s)) or s[r - 1] <= s[0] * np.finfo(np.float64).eps:
         return math.inf
     return float(s[0] / s[r - 1])
+
+
+def robust_sigma(samples: np.ndarray) -> float:
+    """The noise level ``||1.4826 MAD||`` of repeated observations of one error: the norm of
+    each component's scaled median absolute deviation, which a minority of outliers (a
+    selection that jumped for a frame) leaves alone, unlike the standard deviation. 0 for
+    fewer than two samples. Shapes: samples (k, m) -> scalar."""
+    x = np.asarray(samples, dtype=np.float64)
+    if x.ndim != 2 or x.shape[0] < 2:
+        return 0.0
+    mad = np.median(np.abs(x - np.median(x, axis=0)), axis=0)
+    return float(np.linalg.norm(1.4826 * mad))
 
 
 def task_rank(J: np.ndarray, rcond: float) -> int:
@@ -254,6 +274,7 @@ class UVSConfig:
     probe_reach: float = 0.25  # a probe target counts as reached within this fraction of d
     move_max_frames: int = 12
     noise_frames: int = 3
+    probe_frames: int = 3  # frames held at each probe point; their median is its error
     noise_factor: float = 3.0
     noise_floor: float = 1e-6
     broyden_alpha: float = 1.0
@@ -265,6 +286,17 @@ class UVSConfig:
     stall_frames: int = 40  # a re-probe when |E| fell less than stall_drop over this many frames
     stall_drop: float = 0.1
     max_explorations: int = 4
+    # innovation gate: a component further than gate_abs + gate_rel |J dq| (+ the noise) from
+    # what J predicts is an outlier (a selection that jumped) and the prediction stands in for
+    # it, until it has been out gate_frames frames in a row (then the jump is real); 0: off
+    gate_abs: float = 0.03
+    gate_rel: float = 0.5
+    gate_frames: int = 4
+    # and never tighter than gate_k robust standard deviations of the recent innovations: a
+    # source whose every frame jitters (a selection right, but on another corner of the face)
+    # is not gated for its jitter, only for jumps beyond it
+    gate_k: float = 3.0
+    gate_window: int = 20
     sigma0: float = 0.02
     mu_max: float = 0.02
     max_step: float = 0.1  # rad per control period, any joint
@@ -325,7 +357,7 @@ class UVSController:
         self.upper = _vec(upper, self.n, np.inf)
         self.vmax = _vec(max_velocity, self.n, self.cfg.max_velocity)
         self.stats = {"probes": 0, "probes_rejected": 0, "rollbacks": 0, "explorations": 0,
-                      "broyden_updates": 0, "steps": 0}
+                      "broyden_updates": 0, "steps": 0, "gated": 0}
         self.reset()
 
     # -- state
@@ -340,6 +372,8 @@ class UVSController:
         self.noise = 0.0
         self.error_norm = math.nan
         self._prev: Obs | None = None
+        self._out = np.zeros(0, dtype=np.int64)  # frames in a row each component was gated
+        self._innovations: deque[np.ndarray] = deque(maxlen=max(self.cfg.gate_window, 1))
         self._explorer: Generator[np.ndarray, Obs, tuple[np.ndarray, Obs]] | None = None
         self._period = PeriodEstimator(self.cfg.period)
         self._under = 0
@@ -412,6 +446,7 @@ class UVSController:
         self._rollbacks = 0
         self._best = math.inf
         self._recent.clear()
+        self._innovations.clear()  # they measured the old J as much as the error
         self._growing = 0
         self._under = 0
         self.phase = PHASE_SERVO
@@ -428,8 +463,7 @@ class UVSController:
             e, q = yield np.zeros(self.n)
             samples.append(e)
         obs = (e, q)
-        sigma = float(np.linalg.norm(np.std(np.stack(samples), axis=0))) if len(samples) > 1 else 0.0
-        self.noise = max(sigma, cfg.noise_floor)
+        self.noise = max(robust_sigma(np.stack(samples)), cfg.noise_floor)
         threshold = cfg.noise_factor * math.sqrt(2.0) * self.noise
         J = np.zeros((e.shape[0], self.n))
         useful = 0
@@ -442,10 +476,10 @@ class UVSController:
                 target = q0.copy()
                 target[j] = hi
                 obs = yield from self._move_to(target, obs, delta)
-                e_plus, q_plus = obs
+                obs = e_plus, q_plus = yield from self._hold(obs)
                 target[j] = lo
                 obs = yield from self._move_to(target, obs, delta)
-                e_minus, q_minus = obs
+                obs = e_minus, q_minus = yield from self._hold(obs)
                 dq = q_plus - q_minus
                 span = float(dq[j])
                 # joints probed earlier may not sit exactly at q0 (reach tolerance): take their
@@ -474,10 +508,47 @@ class UVSController:
             obs = yield self.cfg.probe_gain * gap / self.period
         return obs
 
+    def _hold(self, obs: Obs) -> Generator[np.ndarray, Obs, Obs]:
+        """Stand still for ``probe_frames`` frames in all: (the component-wise median of their
+        errors, the mean of their joint positions). One frame whose selection jumped does not
+        make a Jacobian column."""
+        es, qs = [obs[0]], [obs[1]]
+        for _ in range(max(self.cfg.probe_frames, 1) - 1):
+            e, q = yield np.zeros(self.n)
+            es.append(e)
+            qs.append(q)
+        return np.median(np.stack(es), axis=0), np.mean(np.stack(qs), axis=0)
+
+    def _gate(self, e: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """``e`` with its outlying components replaced by J's prediction from the last frame
+        (see :attr:`UVSConfig.gate_abs`); counts them in ``stats["gated"]``."""
+        cfg = self.cfg
+        if cfg.gate_frames <= 0 or self._prev is None or self.J is None:
+            self._out = np.zeros(e.shape[0], dtype=np.int64)
+            return e
+        step = self.J @ (q - self._prev[1])
+        pred = self._prev[0] + step
+        innovation = np.abs(e - pred)
+        bound = cfg.gate_abs + cfg.gate_rel * np.abs(step) + cfg.noise_factor * self.noise
+        if len(self._innovations) >= 5 and self._innovations[-1].shape == innovation.shape:
+            # |r| of zero-mean noise has median 0.6745 sigma: 1.4826 median |r| is sigma
+            spread = 1.4826 * np.median(np.stack(self._innovations), axis=0)
+            bound = np.maximum(bound, cfg.gate_k * spread)
+        self._innovations.append(innovation)
+        out = innovation > bound
+        if self._out.shape != out.shape:
+            self._out = np.zeros(e.shape[0], dtype=np.int64)
+        self._out = np.where(out, self._out + 1, 0)
+        held = out & (self._out < cfg.gate_frames)
+        self.stats["gated"] += int(held.any())
+        return np.where(held, pred, e)
+
     # -- servoing
     def _servo_step(self, e: np.ndarray, q: np.ndarray) -> np.ndarray:
         cfg = self.cfg
         assert self.J is not None and self._J_good is not None
+        raw_norm = self.error_norm
+        e = self._gate(e, q)
         if self._prev is not None:
             dq = q - self._prev[1]
             de = e - self._prev[0]
@@ -497,7 +568,7 @@ class UVSController:
                     self._rollbacks = 0
         self._prev = (e, q)
 
-        norm = self.error_norm
+        norm = float(np.linalg.norm(e))
         self._best = min(self._best, norm)
         last = self._recent[-1] if self._recent else math.inf
         self._growing = self._growing + 1 if norm > last else 0
@@ -509,13 +580,14 @@ class UVSController:
             if stalled:
                 return self._start_explore((e, q), f"re-probe: stalled at {norm:.3g}")
 
-        self._under = self._under + 1 if norm < cfg.tolerance else 0
+        # the phase follows what was measured, never a prediction standing in for it
+        self._under = self._under + 1 if raw_norm < cfg.tolerance else 0
         if self.phase != PHASE_CONVERGED and self._under >= cfg.converge_frames:
             self.phase = PHASE_CONVERGED
             self.detail = f"|E| < {cfg.tolerance:g} for {self._under} frames"
-        elif self.phase == PHASE_CONVERGED and norm > cfg.hysteresis * cfg.tolerance:
+        elif self.phase == PHASE_CONVERGED and raw_norm > cfg.hysteresis * cfg.tolerance:
             self.phase = PHASE_SERVO
-            self.detail = f"left tolerance: |E| {norm:.3g}"
+            self.detail = f"left tolerance: |E| {raw_norm:.3g}"
         elif self.phase not in (PHASE_SERVO, PHASE_CONVERGED):
             self.phase = PHASE_SERVO
         return control_velocity(self.J, e, cfg.gain, sigma0=cfg.sigma0, mu_max=cfg.mu_max,

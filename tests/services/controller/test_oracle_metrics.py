@@ -78,6 +78,22 @@ def test_oracle_error_is_zero_on_target_and_stacks_pp_and_ll_per_camera():
     assert one.error.shape == (3,)
 
 
+def test_oracle_outliers_are_whole_blocks_picked_wrong_at_the_given_rate():
+    task = load_task("hammering")
+    truth = make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0])
+    rng = np.random.default_rng(1)
+    wrong = [[bool(np.abs(b.error).max() > 1e-6) for b in
+              oracle_error(task, truth, rng=rng, outliers=0.25).blocks] for _ in range(400)]
+    assert 0.2 < np.mean(wrong) < 0.3
+    for _ in range(20):  # a wrong block moves all its pixels, and psi follows them
+        msg = oracle_error(task, truth, rng=rng, outliers=1.0, outlier_px=50.0)
+        exact = task.truth_blocks(truth)
+        for b, t in zip(msg.blocks, exact, strict=True):
+            assert np.all(np.abs(b.pixels - t.pixels) <= 50.0) and not np.allclose(b.pixels, t.pixels)
+    with pytest.raises(ValueError, match="outliers"):
+        oracle_error(task, truth, outliers=1.5)
+
+
 def test_scaling_divides_pixels_by_the_focal_length_and_keeps_sines():
     msg = GeometricError(task="t", error=np.zeros(3), image_seq=0, blocks=[
         ConstraintBlock(name="point_to_point", kind="point_to_point", camera="left",

@@ -18,6 +18,7 @@ from covgs_controller.uvs import (
     limit_velocity,
     null_space_projector,
     numerical_jacobian,
+    robust_sigma,
     task_rank,
 )
 
@@ -297,3 +298,108 @@ def test_error_size_change_restarts_exploration():
     run(ctrl, lambda q: q - 0.1, np.zeros(2), stop_on=("SERVO",))
     ctrl.step(np.zeros(3), np.zeros(2), 50.0)
     assert ctrl.phase == "EXPLORE" and "size" in ctrl.detail
+
+
+# ---------------------------------------------------------------------------- outliers
+# A learned selector is right in most frames, not all: in the others the error jumps to what
+# another pair of features says. These tests feed the controller such jumps.
+
+
+def test_robust_sigma_ignores_a_minority_of_outliers():
+    rng = np.random.default_rng(0)
+    x = 0.01 * rng.normal(size=(9, 4))
+    x[3] = 5.0
+    assert robust_sigma(x) < 0.05
+    assert np.linalg.norm(np.std(x, axis=0)) > 1.0  # what the standard deviation makes of it
+    assert robust_sigma(x[:1]) == 0.0
+
+
+def _explored(cfg: UVSConfig, A: np.ndarray, jump_every: int) -> UVSController:
+    """Explore the linear plant ``A q`` where every ``jump_every``-th frame's error is off."""
+    ctrl = UVSController(A.shape[1], cfg)
+    q = np.zeros(A.shape[1])
+    for k in range(400):
+        e = A @ q + (3.0 if k % jump_every == jump_every - 1 else 0.0)
+        qdot = ctrl.step(e, q, k * 0.1)
+        if ctrl.phase != "EXPLORE":
+            break
+        q = q + qdot * 0.1
+    assert ctrl.phase == "SERVO" and ctrl.J is not None
+    return ctrl
+
+
+def test_a_frame_that_jumps_while_probing_does_not_make_a_jacobian_column():
+    A = np.random.default_rng(6).normal(0.0, 0.5, (4, 3))
+    ctrl = _explored(UVSConfig(), A, jump_every=5)
+    assert ctrl.J is not None
+    np.testing.assert_allclose(ctrl.J, A, atol=0.05)
+    # one frame per probe point, as before probe_frames: the jumps make columns of their own
+    single = _explored(UVSConfig(probe_frames=1), A, jump_every=5)
+    assert single.J is not None and np.max(np.abs(single.J - A)) > 1.0
+
+
+def _spiky_run(cfg: UVSConfig, rate: float, seed: int = 2) -> tuple[UVSController, float, int]:
+    """The 6 x 7 linear plant of the Broyden test, with a share ``rate`` of its frames'
+    errors replaced by random values. -> (controller, true |E| at the end, frames)."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 0.5, (6, 7))
+    q_star = rng.uniform(-0.3, 0.3, 7)
+    q = q_star + rng.uniform(-0.3, 0.3, 7)
+    ctrl = UVSController(7, cfg)
+    spikes = np.random.default_rng(seed + 100)
+    for k in range(600):
+        e = A @ (q - q_star)
+        if spikes.random() < rate:
+            e = spikes.uniform(-0.5, 0.5, 6)
+        qdot = ctrl.step(e, q, k * 0.1)
+        if ctrl.phase == "CONVERGED":
+            break
+        q = q + qdot * 0.1
+    return ctrl, float(np.linalg.norm(A @ (q - q_star))), k
+
+
+def test_servo_converges_through_frames_whose_error_jumped():
+    ctrl, true_norm, frames = _spiky_run(UVSConfig(), rate=0.1)
+    assert ctrl.phase == "CONVERGED", ctrl.detail
+    assert true_norm < 2 * UVSConfig().tolerance
+    assert ctrl.stats["gated"] > 0 and frames < 400
+    # without the gate and the probe median, the same jumps keep it from converging
+    plain, plain_norm, _ = _spiky_run(UVSConfig(gate_frames=0, probe_frames=1), rate=0.1)
+    assert plain.phase != "CONVERGED" and plain_norm > 10 * true_norm
+
+
+def test_a_lasting_change_of_the_error_is_followed_after_gate_frames():
+    A = np.eye(2)
+    goal = np.array([0.1, -0.1])
+    cfg = UVSConfig(gate_frames=3)
+    ctrl = UVSController(2, cfg)
+    q, _ = run(ctrl, lambda q: A @ (q - goal), np.zeros(2))
+    assert ctrl.phase == "CONVERGED"
+    goal = goal + np.array([0.2, 0.0])  # the target moved: a jump that stays
+    gated0 = ctrl.stats["gated"]
+    q, k = run(ctrl, lambda q: A @ (q - goal), q, stop_on=())
+    assert ctrl.stats["gated"] - gated0 == cfg.gate_frames - 1  # held, then believed
+    np.testing.assert_allclose(q, goal, atol=2 * cfg.tolerance)
+
+
+def _jittery_gated_share(gate_k: float) -> float:
+    """The share of servo frames gated on a linear plant whose every frame jitters by
+    N(0, 0.04) per component (above gate_abs) once the arm has started to move: a selection
+    that is right, but on another corner of the face each frame (still images at rest give
+    the same selection, so exploration measures no noise)."""
+    rng = np.random.default_rng(7)
+    A = rng.normal(0.0, 0.5, (4, 7))
+    ctrl = UVSController(7, UVSConfig(gate_k=gate_k))
+    q = rng.uniform(-0.3, 0.3, 7)
+    servo = 0
+    for k in range(300):
+        jitter = rng.normal(0.0, 0.04, 4) if k >= UVSConfig().noise_frames else 0.0
+        qdot = ctrl.step(A @ q + jitter, q, k * 0.1)
+        servo += ctrl.phase in ("SERVO", "CONVERGED")
+        q = q + qdot * 0.1
+    return ctrl.stats["gated"] / max(servo, 1)
+
+
+def test_jitter_in_every_frame_widens_the_gate_instead_of_being_gated():
+    assert _jittery_gated_share(UVSConfig().gate_k) < 0.15
+    assert _jittery_gated_share(0.0) > 0.3  # a fixed bound would hold most frames back
