@@ -55,6 +55,7 @@ from covgs_perception.learn.features import (
     positions_before,
 )
 from covgs_perception.learn.nn import EnsembleFunction, PruneSizes, TaskFunction
+from covgs_perception.learn.temporal import VoteFilter, feature_flow
 
 FORMAT = "covgs-task-model/1"
 MOTION_MAX_GAP = 1.0  # seconds: an older previous image says nothing about the motion now
@@ -96,11 +97,15 @@ class ModelConfig:
     stick_radius: float = 6.0  # px in a 640 x 480 view: "the same feature as before"
     stick_moved: float = 3.0  # px in a 640 x 480 view the tool's part must have moved from
     # where it was chosen before it holds (the target's holds at once: it does not move)
+    # run time: send the most frequent recent choice, not this frame's (temporal.VoteFilter):
+    # the share of its votes a past pick keeps per frame, in [0, 1); 0 sends every frame's own
+    vote: float = 0.0
+    vote_radius: float = 8.0  # px in a 640 x 480 view: a pick within it is the same choice
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
-            "min_line_length", "stick", "stick_radius", "stick_moved")
+            "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -120,6 +125,10 @@ def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
             raise ValueError(f"{key} must be a number, got {value!r}") from None
         if v < 0 or (kind is int and v < 1):
             raise ValueError(f"{key} must be {'>= 0' if kind is float else '>= 1'}, got {value!r}")
+        if key == "vote" and v >= 1:
+            raise ValueError(f"vote must be < 1 (the share of its votes a pick keeps), got {value!r}")
+        if key == "vote_radius" and v <= 0:
+            raise ValueError(f"vote_radius must be > 0, got {value!r}")
         setattr(new, key, v)
     return new
 
@@ -247,6 +256,7 @@ class TaskModel:
                                 instances=cfg.run_instances)
         self._previous: dict[str, tuple[float | None, np.ndarray]] = {}
         self._picks: dict[str, list[_Pick | None]] = {}  # camera -> last choice per constraint
+        self._votes: dict[tuple[str, int], VoteFilter] = {}  # (camera, constraint) -> filter
 
     def set_run_time(self, **values: Any) -> None:
         """Change fields of :data:`RUN_TIME` (the pruning sizes, ``stick``...) of a loaded model
@@ -262,7 +272,7 @@ class TaskModel:
 
     @property
     def keeps_history(self) -> bool:
-        return self.cfg.use_motion or self.cfg.stick > 0
+        return self.cfg.use_motion or self.cfg.stick > 0 or self.cfg.vote > 0
 
     def features(self, image: np.ndarray, camera: str = "", stamp: float | None = None
                  ) -> Features:
@@ -296,6 +306,7 @@ class TaskModel:
         """Forget every camera's previous image and choices (a new video or trial)."""
         self._previous.clear()
         self._picks.clear()
+        self._votes.clear()
 
     def _followed(self, feats: Features, camera: str, index: int, kind: str
                   ) -> tuple[np.ndarray, _Pick] | None:
@@ -327,6 +338,22 @@ class TaskModel:
                     a[list(g)] = a[idx]
         return inst, now
 
+    def _voted(self, feats: Features, camera: str, index: int, pick: np.ndarray | None
+               ) -> np.ndarray | None:
+        """With ``vote`` on: this frame's top-1 ``pick`` (k, 2) of constraint ``index`` into the
+        camera's :class:`~covgs_perception.learn.temporal.VoteFilter`, its output (k, 2) out
+        (followed between frames by the features' own motion, within twice ``vote_radius``).
+        None with ``vote`` off."""
+        if self.cfg.vote <= 0:
+            return None
+        radius = self.cfg.vote_radius * _px_scale(feats)
+        vf = self._votes.get((camera, index))
+        if vf is None:
+            vf = self._votes[(camera, index)] = VoteFilter(self.cfg.vote, radius)
+        flow = None if feats.xy_before is None else feature_flow(feats.xy, feats.xy_before,
+                                                                  2.0 * radius)
+        return vf.update(pick, flow)
+
     @torch.inference_mode()
     def select_features(self, feats: Features, camera: str = "", top_p: int = 1,
                         exhaustive: bool = False, sizes: PruneSizes | None = None
@@ -354,6 +381,7 @@ class TaskModel:
                                      image=image)
             b, z = fn.score(h0, coords, cand)
             if len(b) == 0:
+                self._voted(feats, camera, ci, None)
                 k, d = fn.struct.n_nodes, self.cfg.z_dim
                 out.append(Selection(c, camera, np.zeros((0, k), np.int64),
                                      np.zeros((0, k, 2)), np.zeros(0), np.zeros((0, d)),
@@ -373,6 +401,10 @@ class TaskModel:
             top = torch.topk(p, min(top_p, len(p))).indices.numpy()
             inst = cand.inst[top]
             px = graphs.orient_lines(feats.xy[inst], c.kind)
+            voted = self._voted(feats, camera, ci, px[0])
+            if voted is not None:
+                px = px.copy()
+                px[0] = voted
             out.append(Selection(c, camera, inst, px, p[top].numpy().astype(np.float64),
                                  z[top].numpy(), c.error(px), len(b)))
             picks.append(_next_pick(feats.xy[inst[0]], inst[0], followed, groups))

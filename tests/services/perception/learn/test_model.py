@@ -95,6 +95,32 @@ def test_a_strong_stick_keeps_the_previous_choice_as_the_scene_moves() -> None:
         np.testing.assert_allclose(a, b)
 
 
+def test_the_vote_sends_the_choice_made_most_often_lately_followed_as_the_scene_moves() -> None:
+    frames = iter(SynthDataset("A", 1).frames(0))
+    img = np.ascontiguousarray(next(frames).images["cam0"])
+    m = _model(False, stick=0.0)
+    m.set_run_time(vote=0.8)
+    assert m.keeps_history
+    first = None
+    for i in range(5):  # the same choice five frames running
+        first = _pixels(m, img, 1.0 + 0.1 * i)
+    assert first is not None
+    _flip_selectors(m)
+    moved = np.ascontiguousarray(np.roll(img, 3, axis=1))
+    # the scene moves 3 px and stays there; the flipped scores choose otherwise
+    flipped = [_pixels(m, moved, 1.5 + 0.1 * i) for i in range(5)]
+    fresh = _model(False, stick=0.0)
+    _flip_selectors(fresh)
+    afresh = _pixels(fresh, moved, 1.5)
+    changed = [not np.allclose(a, f + [3.0, 0.0], atol=3.0) for a, f in zip(afresh, first, strict=True)]
+    assert any(changed)
+    for ci, f in enumerate(first):
+        # the first choice is held, followed 3 px to the right...
+        np.testing.assert_allclose(flipped[0][ci], f + [3.0, 0.0], atol=3.0)
+        if changed[ci]:  # ...until the new one has been picked for long enough
+            np.testing.assert_allclose(flipped[-1][ci], afresh[ci], atol=1e-4)
+
+
 def _parts(pixels: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
     """(tool part, target part) of each block's pixels: PP (2, 2), LL (4, 2)."""
     return [(p[: len(p) // 2], p[len(p) // 2:]) for p in pixels]
@@ -213,4 +239,8 @@ def test_run_time_settings_change_the_pruning_and_name_a_bad_field() -> None:
         m.set_run_time(run_nodes=0)
     with pytest.raises(ValueError, match="stick must be a number"):
         m.set_run_time(stick="lots")
+    with pytest.raises(ValueError, match="vote must be < 1"):
+        m.set_run_time(vote=1)
+    with pytest.raises(ValueError, match="vote_radius must be > 0"):
+        m.set_run_time(vote_radius=0)
     assert m.sizes.nodes == ModelConfig().run_nodes  # a refused change changes nothing

@@ -1,0 +1,138 @@
+"""Run-time filtering of a constraint's choice over time: the mode of the recent top-1 picks.
+
+The selector picks each frame afresh. Where it is right in most frames but not all, the error
+it sends jumps to another pair of features in the frames between, and a visual servo that
+reads those jumps as motion of the task learns a wrong Jacobian. :class:`VoteFilter` sends
+instead the choice the selector made *most often lately*, followed from frame to frame while
+other picks come and go:
+
+- every choice seen lately is a *hypothesis*: its nodes' pixels and its votes;
+- each frame, every hypothesis moves with the image (``flow``), its votes decay by ``decay``,
+  and the frame's top-1 pick adds one vote to the hypothesis it matches (each node within
+  ``radius`` pixels; the pick's own pixels replace the followed ones, so following does not
+  drift) or starts a new one;
+- the output is the hypothesis with the most votes; the current one stays until another has
+  strictly more (no flipping between equals).
+
+A pick made every frame holds ``1 / (1 - decay)`` votes in the steady state: with ``decay``
+0.8, a new choice takes over from such a one after it has been picked three or four frames
+running, while single-frame picks never do. Nothing here knows about images or torch: ``flow`` maps pixels
+of the previous frame to this one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+#: previous-frame pixels (M, 2) -> this frame's (M, 2), NaN where they cannot be followed
+Flow = Callable[[np.ndarray], np.ndarray]
+
+MIN_VOTES = 0.05  # a hypothesis decayed below this is forgotten
+
+
+@dataclass
+class Hypothesis:
+    xy: np.ndarray  # (k, 2) pixels of the choice's nodes, in graph-node order
+    votes: float
+
+
+class VoteFilter:
+    """The temporal mode of one constraint's picks on one camera (see the module doc).
+
+    Shapes: picks and outputs (k, 2) pixels in graph-node order, k fixed per filter.
+    """
+
+    def __init__(self, decay: float, radius: float, max_hypotheses: int = 8) -> None:
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"decay must be in [0, 1), got {decay}")
+        if radius <= 0:
+            raise ValueError(f"radius must be > 0, got {radius}")
+        self.decay = float(decay)
+        self.radius = float(radius)
+        self.max_hypotheses = int(max_hypotheses)
+        self.hypotheses: list[Hypothesis] = []
+        self._current: Hypothesis | None = None
+
+    def reset(self) -> None:
+        self.hypotheses = []
+        self._current = None
+
+    def update(self, pick: np.ndarray | None, flow: Flow | None) -> np.ndarray | None:
+        """One frame: ``pick`` (k, 2) the selector's top-1 (None: it found none), ``flow`` from
+        the previous frame to this one (None: the frames are not related, start afresh).
+        Returns the filtered choice (k, 2), None when there is none."""
+        if flow is None:
+            self.reset()
+        elif self.hypotheses:
+            self._follow(flow)
+        for h in self.hypotheses:
+            h.votes *= self.decay
+        if pick is not None and np.isfinite(pick).all():
+            pick = np.asarray(pick, np.float64)
+            match = self._match(pick)
+            if match is None:
+                match = Hypothesis(pick.copy(), 0.0)
+                self.hypotheses.append(match)
+            match.xy = pick.copy()
+            match.votes += 1.0
+        self.hypotheses = [h for h in self.hypotheses if h.votes >= MIN_VOTES]
+        self.hypotheses.sort(key=lambda h: -h.votes)
+        del self.hypotheses[self.max_hypotheses:]
+        if not self.hypotheses:
+            self._current = None
+            return None
+        best = self.hypotheses[0]
+        if self._current is None or not any(h is self._current for h in self.hypotheses) \
+                or best.votes > self._current.votes:
+            self._current = best
+        return self._current.xy.copy()
+
+    def _follow(self, flow: Flow) -> None:
+        k = self.hypotheses[0].xy.shape[0]
+        moved = np.asarray(flow(np.concatenate([h.xy for h in self.hypotheses])), np.float64)
+        kept = []
+        for i, h in enumerate(self.hypotheses):
+            xy = moved[i * k:(i + 1) * k]
+            if np.isfinite(xy).all():  # a choice with a node lost from view is forgotten
+                h.xy = xy
+                kept.append(h)
+        self.hypotheses = kept
+
+    def _match(self, pick: np.ndarray) -> Hypothesis | None:
+        best, best_d = None, self.radius
+        for h in self.hypotheses:
+            d = float(np.linalg.norm(h.xy - pick, axis=1).max())
+            if d <= best_d:
+                best, best_d = h, d
+        return best
+
+
+def feature_flow(xy: np.ndarray, xy_before: np.ndarray, radius: float) -> Flow:
+    """A :data:`Flow` from a frame's features: a pixel moves by the median displacement of the
+    features that were within ``radius`` of it in the previous frame (NaN when none was).
+
+    Features move with the surface they lie on, so a point between corners of the hammer
+    moves with the hammer. Shapes: xy, xy_before (N, 2) (NaN rows: lost tracks).
+    """
+    xy = np.asarray(xy, np.float64)
+    before = np.asarray(xy_before, np.float64)
+    ok = np.isfinite(before).all(axis=1) & np.isfinite(xy).all(axis=1)
+    xy, before = xy[ok], before[ok]
+    shift = xy - before
+
+    def flow(points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, np.float64).reshape(-1, 2)
+        out = np.full_like(pts, np.nan)
+        if not len(before):
+            return out
+        d = np.linalg.norm(pts[:, None, :] - before[None, :, :], axis=-1)  # (M, N)
+        for i in range(len(pts)):
+            near = d[i] <= radius
+            if near.any():
+                out[i] = pts[i] + np.median(shift[near], axis=0)
+        return out
+
+    return flow

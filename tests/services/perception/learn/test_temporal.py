@@ -1,0 +1,91 @@
+"""The run-time vote filter over a constraint's picks, without images or torch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from covgs_perception.learn.temporal import VoteFilter, feature_flow
+
+A = np.array([[100.0, 100.0], [300.0, 200.0]])  # a PP choice: tool pixel, target pixel
+B = np.array([[150.0, 120.0], [300.0, 200.0]])  # another tool feature, the same target
+
+
+def still(points: np.ndarray) -> np.ndarray:
+    return np.asarray(points, np.float64).copy()
+
+
+def test_a_pick_of_one_frame_does_not_take_over_but_a_lasting_one_does() -> None:
+    vf = VoteFilter(decay=0.8, radius=8.0)
+    for _ in range(10):
+        np.testing.assert_array_equal(vf.update(A, still), A)
+    np.testing.assert_array_equal(vf.update(B, still), A)  # one frame's B
+    np.testing.assert_array_equal(vf.update(A + 2.0, still), A + 2.0)  # A again, re-anchored
+    outs = [vf.update(B, still) for _ in range(6)]
+    # A's votes (about 5) decay by 0.8 a frame while B's grow (from what is left of its one
+    # frame before): B wins on its third frame running
+    assert [np.array_equal(o, B) for o in outs] == [False, False, True, True, True, True]
+
+
+def test_picks_that_come_and_go_leave_the_most_frequent_choice_out() -> None:
+    rng = np.random.default_rng(0)
+    vf = VoteFilter(decay=0.8, radius=8.0)
+    outs = []
+    for _ in range(200):
+        # right in 60% of the frames, otherwise a feature anywhere in the image
+        pick = A if rng.random() < 0.6 else np.stack([rng.uniform(0, 640, 2), A[1]])
+        outs.append(vf.update(pick, still))
+    right = [np.allclose(o, A) for o in outs[5:]]
+    assert np.mean(right) > 0.97  # against 0.6 per frame
+
+
+def test_held_choices_move_with_the_image_and_are_forgotten_when_lost() -> None:
+    vf = VoteFilter(decay=0.8, radius=8.0)
+    for _ in range(5):
+        vf.update(A, still)
+
+    def right_5(points: np.ndarray) -> np.ndarray:
+        return np.asarray(points) + [5.0, 0.0]
+
+    out = vf.update(None, right_5)  # no pick this frame: the held choice, followed
+    np.testing.assert_allclose(out, A + [5.0, 0.0])
+    # within 8 px of where A is now, not of where it was: the same choice
+    np.testing.assert_allclose(vf.update(A + [10.0, 0.0], right_5), A + [10.0, 0.0])
+    assert len(vf.hypotheses) == 1
+
+    def lost(points: np.ndarray) -> np.ndarray:
+        return np.full_like(np.asarray(points, np.float64), np.nan)
+
+    np.testing.assert_array_equal(vf.update(B, lost), B)  # A lost from view: B at once
+    assert len(vf.hypotheses) == 1
+
+
+def test_unrelated_frames_start_afresh_and_votes_fade() -> None:
+    vf = VoteFilter(decay=0.5, radius=8.0)
+    for _ in range(5):
+        vf.update(A, still)
+    np.testing.assert_array_equal(vf.update(B, None), B)  # no flow: a new video
+    for _ in range(3):
+        out = vf.update(None, still)
+    np.testing.assert_array_equal(out, B)
+    for _ in range(2):
+        out = vf.update(None, still)
+    assert out is None and not vf.hypotheses  # 0.5^5 < MIN_VOTES
+
+
+def test_bad_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="decay"):
+        VoteFilter(decay=1.0, radius=8.0)
+    with pytest.raises(ValueError, match="radius"):
+        VoteFilter(decay=0.8, radius=0.0)
+
+
+def test_feature_flow_moves_a_point_with_the_features_around_it() -> None:
+    before = np.array([[10.0, 10.0], [14.0, 10.0], [12.0, 13.0], [200.0, 200.0], [50.0, 50.0]])
+    shift = np.array([[3.0, 1.0], [3.0, 1.0], [4.0, 1.0], [-20.0, 0.0], [0.0, 0.0]])
+    xy = before + shift
+    before[4] = np.nan  # a lost track says nothing
+    flow = feature_flow(xy, before, radius=6.0)
+    out = flow(np.array([[12.0, 11.0], [200.0, 203.0], [50.0, 50.0]]))
+    np.testing.assert_allclose(out[0], [15.0, 12.0])  # the median of its three neighbours
+    np.testing.assert_allclose(out[1], [180.0, 203.0])
+    assert np.isnan(out[2]).all()  # no followed feature near it
