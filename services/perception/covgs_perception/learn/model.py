@@ -26,6 +26,10 @@ selection stops flipping between near-ties (ConAcc), while a choice that cannot 
 (lost, occluded) is made afresh. The tool's part holds only once it has moved
 ``stick_moved`` pixels from where it was chosen: a choice made while the arm stands still (a
 trial's first frames) rests on appearance alone.
+
+With ``ModelConfig.vote > 0`` (default 0.8) what a block carries is not this frame's top-1 but
+the choice picked most often over the last frames (:mod:`covgs_perception.learn.temporal`),
+followed into this frame by the motion of the features around it.
 """
 
 from __future__ import annotations
@@ -98,8 +102,9 @@ class ModelConfig:
     stick_moved: float = 3.0  # px in a 640 x 480 view the tool's part must have moved from
     # where it was chosen before it holds (the target's holds at once: it does not move)
     # run time: send the most frequent recent choice, not this frame's (temporal.VoteFilter):
-    # the share of its votes a past pick keeps per frame, in [0, 1); 0 sends every frame's own
-    vote: float = 0.0
+    # the share of its votes a past pick keeps per frame, in [0, 1); 0 sends every frame's own.
+    # 0.8 raised ConAcc in every cell of the evaluation at the same Acc (perception README)
+    vote: float = 0.8
     vote_radius: float = 8.0  # px in a 640 x 480 view: a pick within it is the same choice
 
 

@@ -21,7 +21,7 @@ from synth import SynthDataset
 
 def _model(use_motion: bool, stick: float = 2.0, seed: int = 0) -> TaskModel:
     task = load_task("hammering")
-    cfg = ModelConfig(run_keypoints=60, use_motion=use_motion, stick=stick)
+    cfg = ModelConfig(run_keypoints=60, use_motion=use_motion, stick=stick, vote=0.0)
     torch.manual_seed(seed)
     return TaskModel(task, cfg, build_functions(task, cfg))
 
