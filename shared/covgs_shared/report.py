@@ -56,6 +56,26 @@ def trials_table(trial_files: list[Path]) -> tuple[str, list[dict[str, Any]]]:
     return "\n".join(rows), records
 
 
+def selection_during_trials(records: list[dict[str, Any]]) -> str:
+    """Per method with an error source and hammer: the share of the trials' error frames whose
+    selection was right in every camera, per constraint (``selection_right`` of
+    ``covgs eval trials``); "" when no record has one."""
+    per: dict[str, dict[str, dict[str, float]]] = {}
+    for r in records:
+        if r.get("selection_right"):
+            per.setdefault(str(r["method"]), {})[str(r["hammer"])] = r["selection_right"]
+    if not per:
+        return ""
+    rows = ["| method | " + " | ".join(f"hammer {h}" for h in HAMMERS) + " |",
+            "|---|" + "---|" * len(HAMMERS)]
+    for method, by_h in per.items():
+        cells = [" / ".join(f"{kind.split('_')[0][0].upper()}{kind.split('_')[-1][0].upper()} "
+                            f"{100 * v:.0f}%" for kind, v in sorted(by_h[h].items()))
+                 if h in by_h else "" for h in HAMMERS]
+        rows.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def error_curves(records: list[dict[str, Any]], out: Path) -> list[Path]:
     """One figure per method: the error norm over the steps of every trial, a panel per hammer."""
     import matplotlib
@@ -97,6 +117,11 @@ def write_report(out: Path, selection: Path | None, trials: list[Path], timing: 
               "Success: the striking face's centre within the face's radius of the nail's top and the "
               "head axis within 10 degrees of the nail's axis, within 60 s of simulated time; random "
               "grasp per trial.", "", table, ""]
+    during = selection_during_trials(records)
+    if during:
+        lines += ["Selection during the trials: the share of the error frames whose selection was "
+                  "right in both cameras (the test of the selection tables, against the sim's truth).",
+                  "", during, ""]
     for p in error_curves(records, out):
         lines += [f"![{p.stem}]({p.name})", ""]
     sel = _load(selection)

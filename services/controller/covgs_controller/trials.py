@@ -27,14 +27,19 @@ Output (``--json OUT``)::
 
     {"config": {...}, "results": [{"method", "hammer", "cameras", "trials", "success_rate",
       "successes", "steps_to_converge": {median, mean, max}, "final_distance_mm": {...},
-      "final_angle_deg": {...}, "details": [{"trial", "seed", "success", "phase", "steps",
-      "sim_time", "wall_time", "distance_m", "radius_m", "angle_deg", "strike_angle_deg",
-      "first_success_step", "detail", "kicks", "error_norms", "phases"}, ...]}, ...]}
+      "final_angle_deg": {...}, "selection_right": {kind: share}, "details": [{"trial", "seed",
+      "success", "phase", "steps", "sim_time", "wall_time", "distance_m", "radius_m",
+      "angle_deg", "strike_angle_deg", "first_success_step", "detail", "kicks", "error_norms",
+      "phases", "selection_right"}, ...]}, ...]}
 
 ``error_norms[k]`` / ``phases[k]``: the controller's ``ControllerState.error_norm`` (the
 normalised error's norm; a baseline reports its own measure) and phase for the frame ``k``
 steps after the reset (``error_seq = f0 + k``), from the first state published for it; None
-where the controller published none (or a NaN norm).
+where the controller published none (or a NaN norm). ``selection_right``: with an error
+source, per constraint kind the share of the trial's error frames whose selected features were
+right in every camera, judged against the truth of the same frame
+(:func:`covgs_shared.judge.correct`, the test of the selection evaluation); a hammer's record
+holds the mean over its trials.
 """
 
 from __future__ import annotations
@@ -60,14 +65,17 @@ import msgpack
 import numpy as np
 import zenoh
 from covgs_shared.bus import SessionArgs, add_session_args, alive, open_session
+from covgs_shared.judge import correct
 from covgs_shared.messages import ControllerState, GeometricError, JointCommand, Truth
 from covgs_shared.procs import free_port, signal_group
+from covgs_shared.task import TaskSpec, load_task
 from covgs_shared.wire import WireError, decode_as
 
 from covgs_controller.metrics import trial_errors
 
 FINAL_PHASES = ("CONVERGED", "FAULT")
 KICK_SOURCE = "trials"  # JointCommand.source of the runner's own zero commands
+KIND_ABBREV = {"point_to_point": "PP", "point_to_line": "PL", "line_to_line": "LL"}
 
 
 # ---------------------------------------------------------------------------- error sources
@@ -222,6 +230,12 @@ class Watcher:
         self.error_at: dict[int, float] = {}  # image_seq -> arrival of its error
         self.command_at = math.nan  # arrival of the newest command (kicks too)
         self.commands = 0  # commands since the count was last zeroed (kicks are counted by the runner)
+        # judging each error frame's selection against the truth of its frame (set up once the
+        # cameras' intrinsics are known): frame -> {constraint kind: right in every camera}
+        self.task: TaskSpec | None = None
+        self.Ks: dict[str, np.ndarray] = {}
+        self.right: dict[int, dict[str, bool]] = {}
+        self._unjudged: dict[int, GeometricError] = {}
         self._subs = [
             session.declare_subscriber(keys.sim_truth, self._cb(Truth, self._on_truth)),
             session.declare_subscriber(keys.controller_state, self._cb(ControllerState, self._on_state)),
@@ -243,6 +257,9 @@ class Watcher:
 
     def _on_truth(self, t: Truth) -> None:
         self.truths[t.frame_id] = t
+        e = self._unjudged.pop(t.frame_id, None)
+        if e is not None:
+            self._judge(e, t)
         if len(self.truths) > 256:
             for k in sorted(self.truths)[:-128]:
                 del self.truths[k]
@@ -259,6 +276,29 @@ class Watcher:
         if len(self.error_at) > 256:
             for k in sorted(self.error_at)[:-128]:
                 del self.error_at[k]
+        if self.task is not None and e.image_seq not in self.right:
+            t = self.truths.get(e.image_seq)
+            if t is not None:
+                self._judge(e, t)
+            else:  # the error overtook its frame's truth
+                self._unjudged[e.image_seq] = e
+                for k in sorted(self._unjudged)[:-64]:
+                    del self._unjudged[k]
+
+    def _judge(self, e: GeometricError, t: Truth) -> None:
+        assert self.task is not None
+        specs = {c.name: c for c in self.task.constraints}
+        right: dict[str, bool] = {}
+        for b in e.blocks:
+            spec = specs.get(b.name)
+            if spec is None or b.camera not in self.Ks or b.camera not in t.points_px:
+                continue
+            ok = correct(spec, b.pixels, t, b.camera, self.Ks[b.camera])
+            right[b.kind] = right.get(b.kind, True) and ok
+        self.right[e.image_seq] = right
+        if len(self.right) > 4096:
+            for k in sorted(self.right)[:-2048]:
+                del self.right[k]
 
     def _on_command(self, c: JointCommand) -> None:
         if c.source != KICK_SOURCE:
@@ -317,6 +357,9 @@ class TrialResult:
     kicks: int = 0  # zero commands the runner sent to a stalled lockstep loop
     error_norms: list[float | None] = field(default_factory=list)  # per step, see the module doc
     phases: list[str | None] = field(default_factory=list)
+    # per constraint kind, the share of the trial's error frames whose selection was right in
+    # every camera (covgs_shared.judge); empty without an error source
+    selection_right: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -479,6 +522,10 @@ class TrialRunner:
                 detail = final.detail if final is not None else (
                     "timeout" if time.monotonic() >= wall_limit else "sim time limit")
                 norms, phases = step_series(self.watch.states, f0, end.frame_id)
+                judged = [r for k, r in self.watch.right.items() if f0 <= k <= end.frame_id]
+                kinds = sorted({kind for r in judged for kind in r})
+                selection_right = {kind: float(np.mean([r[kind] for r in judged if kind in r]))
+                                   for kind in kinds}
         finally:
             self.services.stop("controller")
         err = trial_errors(end)
@@ -489,6 +536,7 @@ class TrialRunner:
             wall_time=time.monotonic() - wall0, distance_m=err.distance_m, radius_m=err.radius_m,
             angle_deg=err.angle_deg, strike_angle_deg=err.strike_angle_deg,
             first_success_step=first_ok, detail=detail, kicks=self._kicks, error_norms=norms, phases=phases,
+            selection_right=selection_right,
         )
 
 
@@ -501,6 +549,9 @@ def summarise(method: str, hammer: str, cameras: str, results: list[TrialResult]
         "steps_to_converge": _stats(conv),
         "final_distance_mm": _stats([1e3 * r.distance_m for r in results]),
         "final_angle_deg": _stats([r.angle_deg for r in results]),
+        "selection_right": {kind: float(np.mean([r.selection_right[kind] for r in results
+                                                 if kind in r.selection_right]))
+                            for kind in sorted({k for r in results for k in r.selection_right})},
         "details": [{k: v for k, v in r.__dict__.items() if k != "extra"} for r in results],
     }
 
@@ -587,6 +638,9 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
                 d = decode_as(RobotDescription, reply.ok.payload.to_bytes())
                 runner.joint_names = list(d.joint_names)
                 ns.camera_names = [c.name for c in d.cameras]
+                with runner.watch.cond:
+                    runner.watch.Ks = {c.name: np.asarray(c.K, np.float64) for c in d.cameras}
+                    runner.watch.task = load_task("hammering")
         if method.needs_errors:
             services.start(source.name, [*source.argv(ns), *args.to_argv()])
             runner._wait_alive(source.service, 120.0, proc=source.name)
@@ -601,10 +655,13 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
                 r = runner.run_trial(hammer, t, seed)
                 trial_results.append(r)
                 first = "-" if r.first_success_step is None else str(r.first_success_step)
+                right = "".join(f" {KIND_ABBREV.get(k, k)} {100 * v:.0f}%"
+                                for k, v in r.selection_right.items())
                 print(f"  {hammer} #{t:<2} seed {seed:<5} {'OK  ' if r.success else 'FAIL'} "
                       f"{r.phase:<9} steps {r.steps:<4} first-ok {first:<4} "
                       f"d {1e3 * r.distance_m:6.1f} mm (r {1e3 * r.radius_m:.0f})  "
-                      f"angle {r.angle_deg:5.1f} deg  wall {r.wall_time:5.1f} s  {r.detail}", flush=True)
+                      f"angle {r.angle_deg:5.1f} deg  wall {r.wall_time:5.1f} s  {r.detail}"
+                      + (f"  selection right:{right}" if right else ""), flush=True)
             summary = summarise(label, hammer, cameras_name, trial_results)
             results.append(summary)
             print(f"{hammer}: success {summary['successes']}/{summary['trials']} "

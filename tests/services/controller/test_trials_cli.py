@@ -6,6 +6,7 @@ import json
 import subprocess
 
 import pytest
+from covgs_shared.task import load_task
 
 from tests.conftest import covgs_cmd
 
@@ -38,6 +39,30 @@ def test_trials_with_the_oracle_report_success_per_hammer(tmp_path):
     assert norms[-1] < 0.004 < norms[0]
     assert phases[-1] == "CONVERGED" and {"EXPLORE", "SERVO"} <= set(phases)
     assert data["config"]["method"] == "uvs" and data["config"]["errors"] == "oracle"
+    # every frame's selection judged against its truth: the oracle's is the truth
+    assert d["selection_right"] == {"line_to_line": 1.0, "point_to_point": 1.0}
+    assert res["selection_right"] == d["selection_right"]
+    assert "selection right: LL 100% PP 100%" in run.stdout
+
+
+def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
+    from covgs_controller.oracle import oracle_error
+    from covgs_controller.trials import Watcher
+
+    from tests.services.controller.test_oracle_metrics import K, make_truth
+
+    task = load_task("hammering")
+    w = Watcher.__new__(Watcher)  # the judging part only: no session
+    w.task, w.Ks, w.right, w._unjudged, w.truths = task, {"left": K, "right": K}, {}, {}, {}
+    truth = make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0])
+    truth.radii.update({"nail.top": 0.003, "hammer.head_axis": 0.015, "nail.axis": 0.003})
+    right = oracle_error(task, truth)
+    w._judge(right, truth)
+    assert w.right[truth.frame_id] == {"point_to_point": True, "line_to_line": True}
+    wrong = oracle_error(task, truth)
+    wrong.blocks[2].pixels = wrong.blocks[2].pixels + 60.0  # the right camera's PP, elsewhere
+    w._judge(wrong, truth)
+    assert w.right[truth.frame_id] == {"point_to_point": False, "line_to_line": True}
 
 
 def test_step_series_takes_the_first_state_of_each_frame():

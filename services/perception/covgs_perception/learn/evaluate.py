@@ -1,14 +1,7 @@
 """Evaluation of selection against ground truth: Acc, ConAcc, baselines, the report.
 
-A frame's top-1 selection is *correct* (the test of issue 4):
-
-* point: the feature lies within the projected region of its truth point, the truth radius
-  projected at the point's depth plus 4 pixels;
-* line: both points lie within the projected tube of the truth axis (the axis segment, radius
-  projected at the axis' mean depth plus 4 pixels), and the line's direction is within 10
-  degrees of the projected axis.
-
-Acc of a video is the share of correct frames; ConAcc the lag-1 autocorrelation of the norm of
+A frame's top-1 selection is *correct* by :func:`covgs_shared.judge.correct` (the test of
+issue 4). Acc of a video is the share of correct frames; ConAcc the lag-1 autocorrelation of the norm of
 the selected constraint's error over the video (:func:`conacc`). A video here is one camera
 of one episode (selection is per camera). Methods: ``covgs`` (the model), ``random`` (a
 uniformly random instance of the frame) and ``hand_tracking`` (the right features picked on
@@ -27,7 +20,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from covgs_shared import geometry
+from covgs_shared.judge import MARGIN_PX, correct, truth_px
 from covgs_shared.messages import Truth
 from covgs_shared.task import ConstraintSpec
 
@@ -35,45 +28,7 @@ from covgs_perception.learn import data, graphs
 from covgs_perception.learn.features import Features
 from covgs_perception.learn.model import Selection, TaskModel, ensemble, load_model, parse_settings
 
-MARGIN_PX = 4.0
-ANGLE_DEG = 10.0
 METHODS = ("covgs", "random", "hand_tracking")
-
-
-def _truth_px(truth: Truth, cam: str, name: str) -> np.ndarray:
-    return np.asarray(truth.points_px[cam][name], np.float64)
-
-
-def point_ok(y: np.ndarray, truth: Truth, cam: str, K: np.ndarray, name: str) -> bool:
-    p = _truth_px(truth, cam, name)
-    r = float(geometry.projected_radius(K, truth.radii[name], p[2])) + MARGIN_PX
-    return bool(np.linalg.norm(np.asarray(y, np.float64) - p[:2]) <= r)
-
-
-def line_ok(ya: np.ndarray, yb: np.ndarray, truth: Truth, cam: str, K: np.ndarray,
-            name: str) -> bool:
-    a = _truth_px(truth, cam, f"{name}.from")
-    b = _truth_px(truth, cam, f"{name}.to")
-    r = float(geometry.projected_radius(K, truth.radii[name], 0.5 * (a[2] + b[2]))) + MARGIN_PX
-    d = geometry.point_to_segment_distance(np.stack([ya, yb]), a[:2], b[:2])
-    ang = float(geometry.line_angle_deg(ya, yb, a[:2], b[:2]))
-    return bool((d <= r).all() and ang <= ANGLE_DEG)
-
-
-def correct(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str, K: np.ndarray
-            ) -> bool:
-    """The correctness test of the module doc, for one instance's pixels (k, 2) in node order."""
-    px = np.asarray(pixels, np.float64)
-    if not np.isfinite(px).all():
-        return False
-    if spec.kind == "point_to_point":
-        return (point_ok(px[0], truth, cam, K, spec.tool)
-                and point_ok(px[1], truth, cam, K, spec.target))
-    if spec.kind == "point_to_line":
-        return (point_ok(px[0], truth, cam, K, spec.tool)
-                and line_ok(px[1], px[2], truth, cam, K, spec.target))
-    return (line_ok(px[0], px[1], truth, cam, K, spec.tool)
-            and line_ok(px[2], px[3], truth, cam, K, spec.target))
 
 
 def conacc(x: Sequence[float]) -> float:
@@ -124,7 +79,7 @@ class HandTracker:
             # close enough to count, else the truth pixel itself (a person would click there)
             picks = []
             for key in self.spec.node_keys():
-                p = _truth_px(truth, cam, key)[:2]
+                p = truth_px(truth, cam, key)[:2]
                 if len(feats):
                     d = np.linalg.norm(feats.xy - p, axis=1)
                     i = int(np.argmin(d))

@@ -3,38 +3,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from covgs_perception.learn import evaluate
-from covgs_shared.messages import Truth
-from covgs_shared.task import load_task
-
-K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
-
-
-def _truth() -> Truth:
-    px = {"hammer.face_center": [100, 100, 1.0], "hammer.head_axis.from": [100, 100, 1.0],
-          "hammer.head_axis.to": [100, 50, 1.0], "nail.top": [100, 110, 1.0],
-          "nail.axis.from": [100, 110, 1.0], "nail.axis.to": [100, 160, 1.0]}
-    return Truth(points_world={}, points_px={"c": {k: np.array(v, float) for k, v in px.items()}},
-                 radii={"hammer.face_center": 0.02, "hammer.head_axis": 0.01, "nail.top": 0.01,
-                        "nail.axis": 0.01})
-
-
-def test_correctness_test_of_the_issue() -> None:
-    pp, ll = load_task("hammering").constraints
-    t = _truth()
-    # face radius 0.02 m at 1 m -> 6 px + 4 margin = 10 px
-    assert evaluate.correct(pp, np.array([[109, 100], [100, 112]]), t, "c", K)
-    assert not evaluate.correct(pp, np.array([[111, 100], [100, 112]]), t, "c", K)
-    assert not evaluate.correct(pp, np.array([[100, 112], [100, 100]]), t, "c", K)  # roles
-    # tube radius 3 px + 4; direction within 10 degrees
-    good = np.array([[102, 95], [101, 60], [99, 120], [101, 150]])
-    assert evaluate.correct(ll, good, t, "c", K)
-    tilted = good.copy()
-    tilted[0], tilted[1] = [99, 98], [106, 60]  # inside the tube but 10.4 degrees off
-    assert not evaluate.correct(ll, tilted, t, "c", K)
-    outside = good.copy()
-    outside[0] = [108, 95]
-    assert not evaluate.correct(ll, outside, t, "c", K)
-    assert not evaluate.correct(ll, np.full((4, 2), np.nan), t, "c", K)
 
 
 def test_conacc_is_the_lag1_autocorrelation() -> None:

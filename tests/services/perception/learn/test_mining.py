@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from covgs_perception.learn import data, evaluate, mining
+from covgs_perception.learn import data, mining
+from covgs_shared import judge
 from synth import SynthDataset
 
 
@@ -47,9 +48,9 @@ def test_frame_labels_are_mostly_right(videos: list[data.PreparedVideo]) -> None
             tr = truths[int(v.frame[t])]
             frames += 1
             labelled += bool(len(lab.tool) and len(lab.target))
-            hits["tool"] += [evaluate.point_ok(v.xy[t, i], tr, "cam0", K, "hammer.face_center")
+            hits["tool"] += [judge.point_ok(v.xy[t, i], tr, "cam0", K, "hammer.face_center")
                              for i in lab.tool]
-            hits["target"] += [evaluate.point_ok(v.xy[t, i], tr, "cam0", K, "nail.top")
+            hits["target"] += [judge.point_ok(v.xy[t, i], tr, "cam0", K, "nail.top")
                                for i in lab.target]
             assert lab.tool_lines.shape[1:] == (2,) and lab.target_lines.shape[1:] == (2,)
             assert (lab.tool_lines[:, 0] < lab.tool_lines[:, 1]).all()
@@ -124,7 +125,7 @@ def test_tool_labels_spread_to_features_moving_with_them(
                                        axis=1) <= 1.0
                 assert v.ok_next[t, i] and (near & along).any()
             for key, lab in (("base", base), ("spread", more)):
-                hits[key] += [evaluate.point_ok(xy[i], truths[int(v.frame[t])], "cam0", K,
+                hits[key] += [judge.point_ok(xy[i], truths[int(v.frame[t])], "cam0", K,
                                                 "hammer.face_center") for i in lab.tool]
     assert grown > 0
     rate = {k: float(np.mean(h)) for k, h in hits.items()}

@@ -1,0 +1,63 @@
+"""Whether a selection is right, from the simulator's ground truth (for evaluation only).
+
+A selected instance is *correct* (the test of the learning issue):
+
+* point: the feature lies within the projected region of its truth point, the truth radius
+  projected at the point's depth plus ``MARGIN_PX`` pixels;
+* line: both points lie within the projected tube of the truth axis (the axis segment, radius
+  projected at the axis' mean depth plus ``MARGIN_PX``), and the line's direction is within
+  ``ANGLE_DEG`` degrees of the projected axis.
+
+Used by the selection evaluation (``covgs eval selection``) and by the trial runner, which
+reports how often the selection the controller servoed on was right.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from covgs_shared import geometry
+from covgs_shared.messages import Truth
+from covgs_shared.task import ConstraintSpec
+
+MARGIN_PX = 4.0
+ANGLE_DEG = 10.0
+
+__all__ = ["ANGLE_DEG", "MARGIN_PX", "correct", "line_ok", "point_ok", "truth_px"]
+
+
+def truth_px(truth: Truth, cam: str, name: str) -> np.ndarray:
+    """(u, v, depth) of the truth point ``name`` in camera ``cam``."""
+    return np.asarray(truth.points_px[cam][name], np.float64)
+
+
+def point_ok(y: np.ndarray, truth: Truth, cam: str, K: np.ndarray, name: str) -> bool:
+    p = truth_px(truth, cam, name)
+    r = float(geometry.projected_radius(K, truth.radii[name], p[2])) + MARGIN_PX
+    return bool(np.linalg.norm(np.asarray(y, np.float64) - p[:2]) <= r)
+
+
+def line_ok(ya: np.ndarray, yb: np.ndarray, truth: Truth, cam: str, K: np.ndarray,
+            name: str) -> bool:
+    a = truth_px(truth, cam, f"{name}.from")
+    b = truth_px(truth, cam, f"{name}.to")
+    r = float(geometry.projected_radius(K, truth.radii[name], 0.5 * (a[2] + b[2]))) + MARGIN_PX
+    d = geometry.point_to_segment_distance(np.stack([ya, yb]), a[:2], b[:2])
+    ang = float(geometry.line_angle_deg(ya, yb, a[:2], b[:2]))
+    return bool((d <= r).all() and ang <= ANGLE_DEG)
+
+
+def correct(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str, K: np.ndarray
+            ) -> bool:
+    """The correctness test of the module doc, for one instance's pixels (k, 2) in node order."""
+    px = np.asarray(pixels, np.float64)
+    if not np.isfinite(px).all():
+        return False
+    if spec.kind == "point_to_point":
+        return (point_ok(px[0], truth, cam, K, spec.tool)
+                and point_ok(px[1], truth, cam, K, spec.target))
+    if spec.kind == "point_to_line":
+        return (point_ok(px[0], truth, cam, K, spec.tool)
+                and line_ok(px[1], px[2], truth, cam, K, spec.target))
+    return (line_ok(px[0], px[1], truth, cam, K, spec.tool)
+            and line_ok(px[2], px[3], truth, cam, K, spec.target))
