@@ -113,10 +113,13 @@ def write_report(out: Path, selection: Path | None, trials: list[Path], timing: 
     out = Path(out)
     lines = [f"# covgs run report{f' ({preset} preset)' if preset else ''}", ""]
     table, records = trials_table(trials)
+    limits = sorted({float(c["max_sim_time"]) for c in
+                     ((_load(f) or {}).get("config", {}) for f in trials) if "max_sim_time" in c})
+    limit = " or ".join(f"{t:g}" for t in limits) or "60"
     lines += ["## Robot trials (the paper's Table III)", "",
               "Success: the striking face's centre within the face's radius of the nail's top and the "
-              "head axis within 10 degrees of the nail's axis, within 60 s of simulated time; random "
-              "grasp per trial.", "", table, ""]
+              f"head axis within 10 degrees of the nail's axis, within {limit} s of simulated time; "
+              "random grasp per trial.", "", table, ""]
     during = selection_during_trials(records)
     if during:
         lines += ["Selection during the trials: the share of the error frames whose selection was "

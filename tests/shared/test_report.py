@@ -17,3 +17,20 @@ def test_selection_during_trials_has_a_row_per_method_with_an_error_source():
     cells = [c.strip() for c in rows[2].strip("|").split("|")]
     assert cells == ["covgs-il+uvs:m", "LL 38% / PP 80%", "", "", "PP 100%"]
     assert selection_during_trials(records[2:]) == ""
+
+
+def test_the_report_states_the_trials_time_limit_and_the_selection_during_them(tmp_path):
+    import json
+
+    from covgs_shared.report import write_report
+
+    trials = tmp_path / "trials.json"
+    trials.write_text(json.dumps({"config": {"max_sim_time": 15.0}, "results": [
+        {"method": "covgs-il+uvs:m", "hammer": "B", "cameras": "stereo", "trials": 2,
+         "successes": 1, "success_rate": 0.5, "details": [],
+         "selection_right": {"point_to_point": 0.5}}]}))
+    text = write_report(tmp_path, None, [trials], [("trials", 1.0)]).read_text()
+    assert "within 15 s of simulated time" in text
+    assert "| covgs-il+uvs:m | stereo |  | 50% (1/2) |" in text
+    assert "| covgs-il+uvs:m |  | PP 50% |" in text
+    assert (tmp_path / "report.html").exists()
