@@ -246,7 +246,11 @@ class ControllerService:
             assert self.idx is not None
             q = js.positions[self.idx]
             t = msg.image_stamp if msg.image_stamp > 0 else recv
+            before = core.phase
             qdot_c = core.step(e, q, t)
+            if core.phase != before:  # the log then tells how a run went: why each re-probe
+                log.info("%s -> %s at frame %d (|E| %.3g): %s", before, core.phase,
+                         msg.image_seq, core.error_norm, core.detail)
             qdot = np.zeros(len(js.names))
             qdot[self.idx] = qdot_c
             self._send(qdot, js)
