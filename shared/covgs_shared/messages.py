@@ -109,6 +109,7 @@ class JointCommand(Message):
 
 
 CONSTRAINT_KINDS = ("point_to_point", "point_to_line", "line_to_line")
+KIND_ABBREV = {"point_to_point": "PP", "point_to_line": "PL", "line_to_line": "LL"}  # tables, logs
 
 
 @dataclass(kw_only=True)

@@ -15,6 +15,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+from covgs_shared.messages import KIND_ABBREV
+
 #: the paper's Table III (success over 10 trials); F is a failure to run at all
 PAPER_TABLE3 = {
     "behaviour cloning (paper)": {"A": "20%", "B": "20%", "C": "F", "D": "F"},
@@ -69,8 +71,8 @@ def selection_during_trials(records: list[dict[str, Any]]) -> str:
     rows = ["| method | " + " | ".join(f"hammer {h}" for h in HAMMERS) + " |",
             "|---|" + "---|" * len(HAMMERS)]
     for method, by_h in per.items():
-        cells = [" / ".join(f"{kind.split('_')[0][0].upper()}{kind.split('_')[-1][0].upper()} "
-                            f"{100 * v:.0f}%" for kind, v in sorted(by_h[h].items()))
+        cells = [" / ".join(f"{KIND_ABBREV.get(kind, kind)} {100 * v:.0f}%"
+                            for kind, v in sorted(by_h[h].items()))
                  if h in by_h else "" for h in HAMMERS]
         rows.append(f"| {method} | " + " | ".join(cells) + " |")
     return "\n".join(rows)

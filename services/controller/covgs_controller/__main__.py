@@ -80,20 +80,16 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
     ns = build_parser(prog).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if ns.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
-    cfg = UVSConfig(gain=ns.gain, tolerance=ns.tolerance, converge_frames=ns.converge_frames,
-                    probe_delta=ns.probe_delta, broyden_alpha=ns.broyden_alpha, cond_max=ns.cond_max,
-                    max_step=ns.max_step, max_velocity=ns.max_velocity, null_gain=ns.null_gain,
-                    period=ns.period, probe_frames=ns.probe_frames, gate_frames=ns.gate_frames,
-                    gate_abs=ns.gate_abs, gate_rel=ns.gate_rel)
-    if not 0 < cfg.broyden_alpha <= 1:
-        print(f"{prog}: --broyden-alpha must be in (0, 1]", file=sys.stderr)
+    try:
+        cfg = UVSConfig(gain=ns.gain, tolerance=ns.tolerance, converge_frames=ns.converge_frames,
+                        probe_delta=ns.probe_delta, broyden_alpha=ns.broyden_alpha,
+                        cond_max=ns.cond_max, max_step=ns.max_step, max_velocity=ns.max_velocity,
+                        null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
+                        gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel)
+    except ValueError as exc:  # the field's flag is its name with dashes
+        name = str(exc).split()[0]
+        print(f"{prog}: --{name.replace('_', '-')}{str(exc)[len(name):]}", file=sys.stderr)
         return 2
-    for flag, value in (("--probe-frames", cfg.probe_frames - 1), ("--gate-frames", cfg.gate_frames),
-                        ("--gate-abs", cfg.gate_abs), ("--gate-rel", cfg.gate_rel)):
-        if value < 0:
-            print(f"{prog}: {flag} must be {'>= 1' if flag == '--probe-frames' else '>= 0'}",
-                  file=sys.stderr)
-            return 2
     opts = ControllerOptions(errors=ns.errors, uvs=cfg, deadline=ns.deadline, ttl=ns.ttl,
                              joints=ns.joints, scales=ns.scale, default_focal=ns.focal,
                              describe_timeout=ns.describe_timeout)

@@ -66,16 +66,15 @@ import numpy as np
 import zenoh
 from covgs_shared.bus import SessionArgs, add_session_args, alive, open_session
 from covgs_shared.judge import correct
-from covgs_shared.messages import ControllerState, GeometricError, JointCommand, Truth
+from covgs_shared.messages import KIND_ABBREV, ControllerState, GeometricError, JointCommand, Truth
 from covgs_shared.procs import free_port, signal_group
-from covgs_shared.task import TaskSpec, load_task
+from covgs_shared.task import ConstraintSpec, load_task
 from covgs_shared.wire import WireError, decode_as
 
 from covgs_controller.metrics import trial_errors
 
 FINAL_PHASES = ("CONVERGED", "FAULT")
 KICK_SOURCE = "trials"  # JointCommand.source of the runner's own zero commands
-KIND_ABBREV = {"point_to_point": "PP", "point_to_line": "PL", "line_to_line": "LL"}
 
 
 # ---------------------------------------------------------------------------- error sources
@@ -232,7 +231,7 @@ class Watcher:
         self.commands = 0  # commands since the count was last zeroed (kicks are counted by the runner)
         # judging each error frame's selection against the truth of its frame (set up once the
         # cameras' intrinsics are known): frame -> {constraint kind: right in every camera}
-        self.task: TaskSpec | None = None
+        self.specs: dict[str, ConstraintSpec] = {}  # constraint name -> spec; empty: no judging
         self.Ks: dict[str, np.ndarray] = {}
         self.right: dict[int, dict[str, bool]] = {}
         self._unjudged: dict[int, GeometricError] = {}
@@ -276,7 +275,7 @@ class Watcher:
         if len(self.error_at) > 256:
             for k in sorted(self.error_at)[:-128]:
                 del self.error_at[k]
-        if self.task is not None and e.image_seq not in self.right:
+        if self.specs and e.image_seq not in self.right:
             t = self.truths.get(e.image_seq)
             if t is not None:
                 self._judge(e, t)
@@ -286,11 +285,9 @@ class Watcher:
                     del self._unjudged[k]
 
     def _judge(self, e: GeometricError, t: Truth) -> None:
-        assert self.task is not None
-        specs = {c.name: c for c in self.task.constraints}
         right: dict[str, bool] = {}
         for b in e.blocks:
-            spec = specs.get(b.name)
+            spec = self.specs.get(b.name)
             if spec is None or b.camera not in self.Ks or b.camera not in t.points_px:
                 continue
             ok = correct(spec, b.pixels, t, b.camera, self.Ks[b.camera])
@@ -640,7 +637,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
                 ns.camera_names = [c.name for c in d.cameras]
                 with runner.watch.cond:
                     runner.watch.Ks = {c.name: np.asarray(c.K, np.float64) for c in d.cameras}
-                    runner.watch.task = load_task("hammering")
+                    runner.watch.specs = {c.name: c for c in load_task("hammering").constraints}
         if method.needs_errors:
             services.start(source.name, [*source.argv(ns), *args.to_argv()])
             runner._wait_alive(source.service, 120.0, proc=source.name)

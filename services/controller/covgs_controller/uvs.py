@@ -307,6 +307,16 @@ class UVSConfig:
     period: float = 0.1  # control period assumed until the stamps say otherwise
     max_velocity: float = 1.0  # rad/s, when the robot does not say
 
+    def __post_init__(self) -> None:
+        if not 0 < self.broyden_alpha <= 1:
+            raise ValueError(f"broyden_alpha must be in (0, 1], got {self.broyden_alpha}")
+        for name in ("probe_frames", "noise_frames", "gate_window"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
 
 class PeriodEstimator:
     """The control period from observation stamps: median of the recent positive gaps.

@@ -403,3 +403,11 @@ def _jittery_gated_share(gate_k: float) -> float:
 def test_jitter_in_every_frame_widens_the_gate_instead_of_being_gated():
     assert _jittery_gated_share(UVSConfig().gate_k) < 0.15
     assert _jittery_gated_share(0.0) > 0.3  # a fixed bound would hold most frames back
+
+
+def test_the_config_refuses_settings_that_cannot_work_naming_the_field():
+    for bad, name in ((dict(broyden_alpha=0.0), "broyden_alpha"), (dict(probe_frames=0), "probe_frames"),
+                      (dict(gate_frames=-1), "gate_frames"), (dict(gate_rel=-0.5), "gate_rel")):
+        with pytest.raises(ValueError, match=name):
+            UVSConfig(**bad)
+    assert UVSConfig(gate_frames=0, probe_frames=1).gate_frames == 0  # the gate off is fine
