@@ -43,6 +43,9 @@ class Image(Message):
     T_world_cam: np.ndarray | None = None  # 4x4, when known
     frame_id: int = 0  # the source's frame number (sim step, capture index)
     dist: np.ndarray | None = None  # OpenCV distortion coefficients, when the image is raw
+    # the source's episode (a sim reset starts a new one): what a consumer keeps from earlier
+    # frames (tracks, votes, a Jacobian) says nothing about a frame of another episode
+    episode: int = 0
 
     def __post_init__(self) -> None:
         if self.encoding not in ENCODINGS:
@@ -150,6 +153,7 @@ class GeometricError(Message):
     latency: float = 0.0  # seconds from the image stamp to publication
     source: str = ""  # "learned" | "oracle" | ...
     model: str = ""  # model id when learned
+    episode: int = 0  # the images' episode (see Image.episode)
 
     def __post_init__(self) -> None:
         self.error = _f64(self.error).reshape(-1)
@@ -192,6 +196,7 @@ class Truth(Message):
     T_world_target: np.ndarray = field(default_factory=lambda: np.eye(4))
     hammer: str = ""
     frame_id: int = 0
+    episode: int = 0  # the scene's reset count (see Image.episode)
 
 
 CONTROLLER_PHASES = ("IDLE", "EXPLORE", "SERVO", "CONVERGED", "HOLD", "FAULT")

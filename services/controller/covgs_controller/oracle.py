@@ -50,7 +50,8 @@ def oracle_error(task: TaskSpec, truth: Truth, cameras: list[str] | None = None,
                                          error=spec.error(px), pixels=px, scores=b.scores))
         blocks = noisy
     return GeometricError(task=task.name, error=GeometricError.stack(blocks), blocks=blocks,
-                          image_seq=truth.frame_id, image_stamp=truth.stamp, source="oracle")
+                          image_seq=truth.frame_id, image_stamp=truth.stamp, source="oracle",
+                          episode=truth.episode)
 
 
 class OracleService:

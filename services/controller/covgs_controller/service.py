@@ -94,6 +94,7 @@ class ControllerService:
         self._source_alive: set[str] = set()
         self._hold: str | None = None  # why we hold, None when not holding
         self._last_seq: int | None = None
+        self._last_episode: int | None = None
         self._last_fresh = math.nan  # monotonic receipt time of the last fresh error
         self._last_state = 0.0
         self._phase_out = PHASE_IDLE
@@ -221,12 +222,15 @@ class ControllerService:
             if self._last_seq is not None and msg.image_seq == self._last_seq:
                 self.node.counters.inc("errors.duplicate")
                 return
-            if self._last_seq is not None and msg.image_seq < self._last_seq and self.core:
-                # the source restarted its count (a new trial, a restarted perception):
-                # the map from joints to errors may have changed, so start over
+            new_episode = self._last_episode is not None and msg.episode != self._last_episode
+            if self._last_seq is not None and (msg.image_seq < self._last_seq or new_episode) \
+                    and self.core:
+                # a sim reset (a new grasp) or a source that restarted its count: the map
+                # from joints to errors may have changed, so start over
                 self.core.reset()
                 self.node.counters.inc("episodes")
             self._last_seq = msg.image_seq
+            self._last_episode = msg.episode
             self._last_fresh = recv
             js = self._match_joint_state(msg.image_stamp)
             if js is None:

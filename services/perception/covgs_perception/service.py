@@ -41,6 +41,8 @@ class Selector(Protocol):
     def select(self, images: dict[str, np.ndarray], top_p: int = 1,
                stamp: float | None = None) -> list[ConstraintBlock]: ...
 
+    # optional: ``reset_motion()``, forget the image history (called when the episode changes)
+
 
 ModelLoader = Callable[[str], Selector]
 
@@ -60,6 +62,7 @@ class FrameSet:
     frame_id: int
     stamp: float
     images: dict[str, Image] = field(default_factory=dict)
+    episode: int = 0
     received: float = field(default_factory=time.time)  # wall clock of the first image
 
 
@@ -92,7 +95,8 @@ class FrameAssembler:
                 settling = now - self._first_seen < self._settle
             elif img.camera not in self.cameras:
                 return None
-            fs = self._pending.setdefault(img.frame_id, FrameSet(img.frame_id, img.stamp))
+            fs = self._pending.setdefault(img.frame_id, FrameSet(img.frame_id, img.stamp,
+                                                                       episode=img.episode))
             fs.images[img.camera] = img
             fs.stamp = min(fs.stamp, img.stamp)
             # while the camera set is still being learned, keep the sets (do not drop them)
@@ -205,6 +209,7 @@ class PerceptionService:
         # older load that finishes after a newer one was asked for is thrown away
         self._job_id = ""
         self._load_seq = 0
+        self._episode: int | None = None  # of the last frame set processed
         self._stop = threading.Event()
         self._overlay_pubs: dict[str, Any] = {}
         self.latencies: list[float] = []
@@ -298,11 +303,20 @@ class PerceptionService:
             self.node.counters.inc("frames_without_model")
             return None
         rgb = {cam: np.ascontiguousarray(img.rgb()) for cam, img in fs.images.items()}
+        if self._episode is not None and fs.episode != self._episode:
+            # a reset (a new grasp, a new hammer): the images before it are another scene, and
+            # tracking the last choice into this one would carry a stale pick
+            reset = getattr(model, "reset_motion", None)
+            if reset is not None:
+                reset()
+            self.node.counters.inc("episodes")
+        self._episode = fs.episode
         # the stamp gives a motion-aware model the time since the previous frame set
         blocks = model.select(rgb, top_p=self._top_p, stamp=fs.stamp)
         msg = GeometricError(
             task=self.task_name, error=GeometricError.stack(blocks), blocks=blocks,
             image_seq=fs.frame_id, image_stamp=fs.stamp, source="learned", model=model_id(model),
+            episode=fs.episode,
         )
         # The error carries the images' stamp (the scene it describes). Latency is from that
         # stamp when it is wall-clock time; a lockstep sim stamps simulated time, and then the

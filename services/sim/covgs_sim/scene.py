@@ -316,6 +316,7 @@ class Scene:
         self.hammer_spec: HammerSpec = hammer if isinstance(hammer, ObjectSpec) else load_hammer(hammer)
         self.time = 0.0
         self.frame_id = 0
+        self.episode = 0  # resets so far; the first is made here, so trials count from 1
         self.mode = "robot"
         self._poses: dict[str, tuple[list[float], list[float]]] = {}
         self._roles: dict[str, int] = {}
@@ -524,6 +525,7 @@ class Scene:
         """Start a trial: a new grasp (random from the hammer file unless given), props laid
         out from ``seed``, the arm at ``q0`` (default: :attr:`home_q`)."""
         self.seed = int(seed) if seed is not None else int(getattr(self, "seed", 0)) + 1
+        self.episode += 1
         rng = np.random.default_rng(self.seed)
         if grasp is None:
             grasp = Grasp.random(self.hammer_spec, rng)
@@ -672,7 +674,8 @@ class Scene:
             px[c.name] = {n: uvz[i].copy() for i, n in enumerate(names)}
         return Truth(points_world=world, points_px=px, radii=radii,
                      T_world_tool=self._T_world_tool.copy(), T_world_target=self.T_world_target.copy(),
-                     hammer=self.hammer_spec.name, frame_id=self.frame_id, stamp=self.time)
+                     hammer=self.hammer_spec.name, frame_id=self.frame_id, stamp=self.time,
+                     episode=self.episode)
 
     # ------------------------------------------------------------------ rendering
 

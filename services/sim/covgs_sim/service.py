@@ -204,7 +204,7 @@ class SimService:
             self._pub_img[c.name].put(Image(
                 camera=c.name, width=c.width, height=c.height, encoding="rgb8", data=views[c.name],
                 K=np.asarray(c.K), T_world_cam=np.asarray(c.T_world_cam), frame_id=truth.frame_id,
-                stamp=stamp))
+                episode=truth.episode, stamp=stamp))
         self._pub_truth.put(truth)
         self.node.counters.set("frame_id", float(truth.frame_id))
 

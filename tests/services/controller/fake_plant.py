@@ -70,6 +70,8 @@ class FakePlant:
                  rate: float, period: float, noise: float) -> None:
         self.source, self.clock, self.kind = source, clock, kind
         self.A, self.B = plant_map(kind, seed)
+        self.seed = seed
+        self.episode = 0
         rng = np.random.default_rng(seed + 1)
         self.q_star = rng.uniform(-0.4, 0.4, N)
         self.q = self.q_star + rng.uniform(-0.35, 0.35, N)
@@ -127,6 +129,10 @@ class FakePlant:
                 self.raise_token()
             elif word == "kick" and self.clock == "lockstep":
                 self._publish_frame()
+            elif word == "new_episode":  # a reset: a new map from joints to errors (a new grasp)
+                self.episode += 1
+                self.A, self.B = plant_map(self.kind, self.seed + 100 * self.episode)
+                self.q_star = self.q + self.rng.uniform(-0.35, 0.35, N)
 
     def _on_cmd(self, cmd: JointCommand, key: str) -> None:
         v = np.zeros(N)
@@ -177,7 +183,7 @@ class FakePlant:
                                           scores=np.ones(1)))
         self.err_pub.put(GeometricError(task="fake", error=GeometricError.stack(blocks), blocks=blocks,
                                         image_seq=self.frame, image_stamp=stamp, source=self.source,
-                                        stamp=stamp))
+                                        stamp=stamp, episode=self.episode))
         self.frame += 1
 
     def run(self) -> None:

@@ -33,6 +33,26 @@ def test_lockstep_converges_with_one_command_per_frame(router, procs, watch, tmp
     assert s is not None and np.isfinite(s.condition) and s.condition >= 1.0
 
 
+def test_a_new_episode_starts_over(router, procs, watch, tmp_path):
+    """A sim reset (the errors' episode changes, frame numbers go on): a new grasp maps the
+    joints to the errors differently, so the controller explores again and converges anew."""
+    start_plant(procs, router, tmp_path, "--clock", "lockstep", "--source", "oracle")
+    start_controller(procs, router, tmp_path, watch, "--errors", "oracle")
+    watch.ctl("kick")
+    wait_until(lambda: watch.phase() == "CONVERGED", timeout=40, what="CONVERGED")
+    seen = len(watch.states)
+    watch.ctl("new_episode")
+    wait_until(lambda: watch.plant_stats()["error_norm"] > 0.1, timeout=5, what="the new target")
+    watch.ctl("kick")
+    wait_until(lambda: any(s.phase == "EXPLORE" for s in watch.states[seen:]), timeout=10,
+               what="a new exploration")
+    wait_until(lambda: watch.phase() == "CONVERGED", timeout=40, what="CONVERGED again")
+    assert watch.plant_stats()["error_norm"] < 0.004 * 1.5
+    c = wait_until(lambda: (k := watch.counters()).get("episodes") and k, timeout=10,
+                   what="the episodes counter")
+    assert c["episodes"] == 1
+
+
 def test_deadline_hold_zeroes_and_resumes(router, procs, watch, tmp_path):
     start_plant(procs, router, tmp_path, "--clock", "realtime", "--rate", "20", "--source", "perception")
     start_controller(procs, router, tmp_path, watch, "--errors", "perception", "--deadline", "0.3")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import zenoh
 from covgs_shared.bus import SessionArgs, alive, open_session
-from covgs_shared.messages import ControllerState, JointCommand, JointState
+from covgs_shared.messages import ControllerState, JointCommand, JointState, Status
 from covgs_shared.wire import decode_as
 
 from tests.conftest import covgs_cmd, wait_until
@@ -72,10 +72,12 @@ class Watch:
         self.commands: list[JointCommand] = []
         self.joint_states: list[JointState] = []
         self.js_times: list[float] = []  # monotonic receipt time of each joint state
+        self.statuses: dict[str, Status] = {}  # controller instance -> its newest Status
         self._subs = [
             self.session.declare_subscriber(self.keys.controller_state, self._on(ControllerState, self.states)),
             self.session.declare_subscriber(self.keys.cmd_joint_velocity, self._on(JointCommand, self.commands)),
             self.session.declare_subscriber(self.keys.joint_state, self._on_js),
+            self.session.declare_subscriber(f"{self.keys.root}/status/controller/*", self._on_status),
         ]
 
     def _on(self, cls, into):
@@ -90,6 +92,16 @@ class Watch:
         with self.lock:
             self.joint_states.append(msg)
             self.js_times.append(time.monotonic())
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        msg = decode_as(Status, sample.payload.to_bytes())
+        with self.lock:
+            self.statuses[msg.instance] = msg
+
+    def counters(self, instance: str = "controller") -> dict[str, float]:
+        with self.lock:
+            st = self.statuses.get(instance)
+            return dict(st.counters) if st else {}
 
     def phase(self) -> str | None:
         with self.lock:

@@ -112,7 +112,8 @@ class Bus:
             return {o.camera: o for o in self.overlays if o.frame_id == frame_id}
 
     # -- publishing
-    def publish_set(self, frame_id: int, pixels: dict[str, np.ndarray] | None = None) -> float:
+    def publish_set(self, frame_id: int, pixels: dict[str, np.ndarray] | None = None,
+                    episode: int = 0) -> float:
         """One image per camera with this frame id and the same (wall-clock) stamp."""
         stamp = time.time()
         with self._lock:
@@ -121,7 +122,7 @@ class Bus:
             data = (pixels or {}).get(cam, self.pixels[cam])
             self._pubs[cam].put(encode(Image(
                 camera=cam, width=self.width, height=self.height, encoding="rgb8", data=data,
-                K=K, frame_id=frame_id, stamp=stamp)))
+                K=K, frame_id=frame_id, episode=episode, stamp=stamp)))
         return stamp
 
     def put_raw(self, key: str, payload: bytes) -> None:

@@ -129,6 +129,18 @@ def test_errors_for_frame_sets_with_overlays(start: Start, bus: Bus, models: Mod
     assert c["images"] == 6 and c.get("process_errors", 0) == 0 and c["model_swaps"] == 1
 
 
+def test_a_new_episode_drops_the_image_history(start: Start, bus: Bus, models: Models) -> None:
+    """Frames of a new episode (a sim reset) are another scene: the history-keeping model
+    (the vote over time) starts afresh, and the error names the episode it describes."""
+    svc = start("--model", str(models["one"][0]))
+    for fid, episode in ((1, 3), (2, 3), (3, 4), (4, 4)):
+        bus.publish_set(fid, episode=episode)
+        assert bus.wait_error(fid).episode == episode
+    c = wait_until(lambda: (k := bus.counters(svc.instance)).get("errors_published", 0) >= 4 and k,
+                   what="the Status counting four errors")
+    assert c["episodes"] == 1
+
+
 def test_hot_swap_without_gap(start: Start, bus: Bus, models: Models) -> None:
     (p1, id1), (p2, id2) = models["one"], models["two"]
     svc = start("--model", str(p1))

@@ -144,6 +144,7 @@ def _run_episode(bus: Bus, seed: int, commands: list[np.ndarray]) -> list[tuple[
                        js.positions.tobytes(), tr.T_world_tool.tobytes(),
                        np.stack([tr.points_px["left"][k] for k in sorted(tr.points_px["left"])]).tobytes()))
         assert imgs["left"].frame_id == tr.frame_id and imgs["left"].encoding == "rgb8"
+        assert imgs["left"].episode == imgs["right"].episode == tr.episode == t0.episode
         assert imgs["left"].data.shape == (120, 160, 3)
     return frames
 
@@ -157,9 +158,12 @@ def test_lockstep_determinism_describe_and_reset(lockstep: tuple[Bus, Any]) -> N
     assert np.all(desc.max_velocity > 0) and np.all(desc.lower < desc.upper)
     rng = np.random.default_rng(4)
     cmds = [rng.normal(0, 0.5, 7) for _ in range(4)]
+    e0 = bus.reset(7).episode
     a = _run_episode(bus, 7, cmds)
     b = _run_episode(bus, 7, cmds)
     assert a == b
+    # each reset is a new episode (what perception and the controller start over on)
+    assert bus.reset(7).episode == e0 + 3
     assert a[0][2] != a[1][2]  # the arm moved between frames
     t8 = bus.reset(8, hammer="B")
     assert t8.hammer == "B" and "hammer.face_center" in t8.points_world
