@@ -8,8 +8,9 @@ robot are driven by the same code. The one timer, the watchdog, only ever stops 
 Safety, in order of precedence:
 - e-stop (``cmd/estop``, latching until a message with ``engaged=False``): zero, HOLD;
 - the error source's liveliness token gone (``covgs/alive/<perception|oracle>/*``): zero, HOLD;
-- no fresh error for ``deadline`` seconds (or one that arrives older than that, except on a
-  lockstep plant, which waits for the command however long the error took): zero, HOLD;
+- no fresh error for ``deadline`` seconds, or one that arrives older than that: zero, HOLD
+  (not on a lockstep plant: it waits for the command however long the error takes, so a slow
+  error source, such as learned perception on a busy CPU, is no danger there);
 - resumes on the next fresh error once none of these holds.
 Every command carries ``ttl`` (capped by the robot's ``command_ttl_max``), so a dead
 controller stops the arm by itself. On a lockstep plant the holds do not send an extra zero
@@ -314,7 +315,8 @@ class ControllerService:
         while not self._stop.wait(0.02):
             with self._lock:
                 now = time.monotonic()
-                if self._hold is None and not math.isnan(self._last_fresh) and \
+                if self._hold is None and not self.lockstep and \
+                        not math.isnan(self._last_fresh) and \
                         now - self._last_fresh > self.opts.deadline:
                     self._enter_hold(f"deadline: no fresh error for {self.opts.deadline * 1e3:.0f} ms")
                 if now - self._last_state > self.opts.state_period:

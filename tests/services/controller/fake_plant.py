@@ -67,7 +67,7 @@ def errors_of(q: np.ndarray, q_star: np.ndarray, kind: str, A: np.ndarray, B: np
 
 class FakePlant:
     def __init__(self, args: SessionArgs, source: str, clock: str, kind: str, seed: int,
-                 rate: float, period: float, noise: float) -> None:
+                 rate: float, period: float, noise: float, error_delay: float = 0.0) -> None:
         self.source, self.clock, self.kind = source, clock, kind
         self.A, self.B = plant_map(kind, seed)
         self.seed = seed
@@ -76,6 +76,7 @@ class FakePlant:
         self.q_star = rng.uniform(-0.4, 0.4, N)
         self.q = self.q_star + rng.uniform(-0.35, 0.35, N)
         self.noise = noise
+        self.error_delay = error_delay
         self.rng = rng
         self.rate, self.period = rate, period
         self.node = Node("fakeplant", args)
@@ -181,9 +182,13 @@ class FakePlant:
             blocks.append(ConstraintBlock(name="line_to_line", kind="line_to_line", camera=cam,
                                           error=e[3 * c + 2:3 * c + 3], pixels=np.zeros((4, 2)),
                                           scores=np.ones(1)))
-        self.err_pub.put(GeometricError(task="fake", error=GeometricError.stack(blocks), blocks=blocks,
-                                        image_seq=self.frame, image_stamp=stamp, source=self.source,
-                                        stamp=stamp, episode=self.episode))
+        msg = GeometricError(task="fake", error=GeometricError.stack(blocks), blocks=blocks,
+                             image_seq=self.frame, image_stamp=stamp, source=self.source,
+                             stamp=stamp, episode=self.episode)
+        if self.error_delay > 0:
+            threading.Timer(self.error_delay, self.err_pub.put, args=(msg,)).start()
+        else:
+            self.err_pub.put(msg)
         self.frame += 1
 
     def run(self) -> None:
@@ -214,10 +219,13 @@ def main(argv: list[str]) -> int:
     p.add_argument("--rate", type=float, default=20.0)
     p.add_argument("--period", type=float, default=0.05)
     p.add_argument("--noise", type=float, default=0.0)
+    p.add_argument("--error-delay", type=float, default=0.0,
+                   help="lockstep: publish each frame's error this long after its joint state "
+                        "(a slow error source)")
     add_session_args(p)
     ns = p.parse_args(argv)
     plant = FakePlant(SessionArgs.from_namespace(ns), ns.source, ns.clock, ns.map, ns.seed,
-                      ns.rate, ns.period, ns.noise)
+                      ns.rate, ns.period, ns.noise, ns.error_delay)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: plant.stop.set())
     plant.run()

@@ -53,6 +53,20 @@ def test_a_new_episode_starts_over(router, procs, watch, tmp_path):
     assert c["episodes"] == 1
 
 
+def test_lockstep_waits_for_a_slow_error_source_without_holding(router, procs, watch, tmp_path):
+    """Errors 0.5 s after their frame, over the 0.3 s deadline: a lockstep plant does not move
+    meanwhile, so the controller keeps stepping (no HOLD, one command per frame)."""
+    start_plant(procs, router, tmp_path, "--clock", "lockstep", "--source", "oracle",
+                "--error-delay", "0.5")
+    start_controller(procs, router, tmp_path, watch, "--errors", "oracle", "--deadline", "0.3")
+    watch.ctl("kick")
+    wait_until(lambda: watch.plant_stats()["commands"] >= 8, timeout=30, what="8 commands")
+    assert not any(s.phase == "HOLD" for s in watch.states)
+    st = watch.plant_stats()
+    assert st["doubles"] == 0 and st["frames"] - 1 <= st["commands"] <= st["frames"], st
+    assert watch.counters().get("holds", 0) == 0
+
+
 def test_deadline_hold_zeroes_and_resumes(router, procs, watch, tmp_path):
     start_plant(procs, router, tmp_path, "--clock", "realtime", "--rate", "20", "--source", "perception")
     start_controller(procs, router, tmp_path, watch, "--errors", "perception", "--deadline", "0.3")
