@@ -57,6 +57,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="the gate: off by more than this (normalised) ...")
     p.add_argument("--gate-rel", type=float, default=d.gate_rel,
                    help="... plus this times the predicted change")
+    p.add_argument("--backtrack", type=float, default=d.backtrack,
+                   help="a re-probe where |E| is over this times the episode's least first moves "
+                        "back to where that was (0: off)")
     p.add_argument("--period", type=float, default=d.period, help="control period assumed until measured (s)")
     p.add_argument("--scale", type=parse_scales, default={},
                    help="per-form error divisors, e.g. point_to_point=560,parallel=1 "
@@ -85,7 +88,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
                         probe_delta=ns.probe_delta, broyden_alpha=ns.broyden_alpha,
                         cond_max=ns.cond_max, max_step=ns.max_step, max_velocity=ns.max_velocity,
                         null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
-                        gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel)
+                        gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,
+                        backtrack=ns.backtrack)
     except ValueError as exc:  # the field's flag is its name with dashes
         name = str(exc).split()[0]
         print(f"{prog}: --{name.replace('_', '-')}{str(exc)[len(name):]}", file=sys.stderr)

@@ -32,7 +32,10 @@ controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motion
    ``rcond`` of the largest (stereo pixel errors of one 3-D point span fewer dimensions than
    they have components). Several roll-backs in a row, an error growing for several frames
    in a row, or one that fell by less than ``stall_drop`` over ``stall_frames`` frames
-   trigger a new exploration.
+   trigger a new exploration. When ``||E||`` is then over ``backtrack`` times the least
+   ``||E||`` servoing reached in the episode, the arm first goes back to the joints where that
+   was and explores there: the steps that made it worse (a wrong selection that lasted, which
+   led the arm astray) are undone, as in a line search.
 3. Control law, a velocity command over the free joints f::
 
        q_dot_f = -lambda * J_f^#(E) + (I - J_f^+ J_f) * k_null * z(q)
@@ -286,6 +289,10 @@ class UVSConfig:
     stall_frames: int = 40  # a re-probe when |E| fell less than stall_drop over this many frames
     stall_drop: float = 0.1
     max_explorations: int = 4
+    # a re-probe where |E| is over backtrack times the least |E| of the episode first moves the
+    # arm back to where that was (the step that made it worse is undone, as a line search
+    # would), so the new Jacobian is measured where the error and the selection were good; 0: off
+    backtrack: float = 2.0
     # innovation gate: a component further than gate_abs + gate_rel |J dq| (+ the noise) from
     # what J predicts is an outlier (a selection that jumped) and the prediction stands in for
     # it, until it has been out gate_frames frames in a row (then the jump is real); 0: off
@@ -313,7 +320,7 @@ class UVSConfig:
         for name in ("probe_frames", "noise_frames", "gate_window"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k"):
+        for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k", "backtrack"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -367,7 +374,7 @@ class UVSController:
         self.upper = _vec(upper, self.n, np.inf)
         self.vmax = _vec(max_velocity, self.n, self.cfg.max_velocity)
         self.stats = {"probes": 0, "probes_rejected": 0, "rollbacks": 0, "explorations": 0,
-                      "broyden_updates": 0, "steps": 0, "gated": 0}
+                      "broyden_updates": 0, "steps": 0, "gated": 0, "backtracks": 0}
         self.reset()
 
     # -- state
@@ -392,11 +399,18 @@ class UVSController:
         self._recent: deque[float] = deque(maxlen=self.cfg.stall_frames)
         self._growing = 0
         self._explorations = 0
+        self._least = math.inf  # the least gated |E| of the episode (servoing), and where
+        self._q_least: np.ndarray | None = None
 
     @property
     def condition(self) -> float:
         """cond(J) over the task's rank (see :func:`condition_number`)."""
         return condition_number(self.J, self.rank) if self.J is not None else math.nan
+
+    @property
+    def least(self) -> tuple[float, np.ndarray | None]:
+        """The least (gated) |E| servoing reached in this episode, and the joints it was at."""
+        return self._least, None if self._q_least is None else self._q_least.copy()
 
     @property
     def period(self) -> float:
@@ -438,7 +452,13 @@ class UVSController:
         self.stats["explorations"] += 1
         self.phase = PHASE_EXPLORE
         self.detail = why
-        self._explorer = self._explore(obs)
+        start = None
+        if (self.cfg.backtrack > 0 and self._q_least is not None
+                and self.error_norm > self.cfg.backtrack * self._least):
+            start = self._q_least
+            self.detail = f"{why}; back to where |E| was {self._least:.3g}"
+            self.stats["backtracks"] += 1
+        self._explorer = self._explore(obs, start)
         return next(self._explorer)
 
     def _explore_step(self, obs: Obs) -> np.ndarray:
@@ -464,8 +484,11 @@ class UVSController:
                        f"noise {self.noise:.2g}")
         return self._servo_step(*last)
 
-    def _explore(self, obs: Obs) -> Generator[np.ndarray, Obs, tuple[np.ndarray, Obs]]:
+    def _explore(self, obs: Obs, start: np.ndarray | None = None
+                 ) -> Generator[np.ndarray, Obs, tuple[np.ndarray, Obs]]:
         cfg = self.cfg
+        if start is not None:
+            obs = yield from self._move_to(start, obs, cfg.probe_delta)
         e, q = obs
         q0 = q.copy()
         samples = [e]
@@ -580,6 +603,8 @@ class UVSController:
 
         norm = float(np.linalg.norm(e))
         self._best = min(self._best, norm)
+        if norm < self._least:
+            self._least, self._q_least = norm, q.copy()
         last = self._recent[-1] if self._recent else math.inf
         self._growing = self._growing + 1 if norm > last else 0
         stalled = len(self._recent) == self._recent.maxlen and norm > (1.0 - cfg.stall_drop) * self._recent[0]

@@ -411,3 +411,44 @@ def test_the_config_refuses_settings_that_cannot_work_naming_the_field():
         with pytest.raises(ValueError, match=name):
             UVSConfig(**bad)
     assert UVSConfig(gate_frames=0, probe_frames=1).gate_frames == 0  # the gate off is fine
+
+
+
+def _astray_run(cfg: UVSConfig) -> tuple[UVSController, np.ndarray, np.ndarray]:
+    """Servo until |E| < 0.1, then a selection gone wrong: from there the error follows another
+    map (rotated by 150 degrees, three times as steep, jittering), so the arm is led astray
+    until the controller re-probes. Returns (controller, where |E| was least when it re-probed, the joints
+    at the exploration's first still frame: where its probes are centred)."""
+    A = np.diag([1.0, 0.5])
+    goal = np.array([0.3, -0.2])
+    th = math.radians(150.0)
+    wrong_map = 3.0 * A @ np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    ctrl = UVSController(2, cfg)
+    q = np.zeros(2)
+    astray_from: tuple[np.ndarray, np.ndarray] | None = None
+    q_least = None
+    for k in range(600):
+        true = A @ (q - goal)
+        if astray_from is None and q_least is None and ctrl.phase == "SERVO" \
+                and float(np.linalg.norm(true)) < 0.1:
+            astray_from = (q.copy(), true.copy())
+        # (the wrong pick jitters too: a sawtooth of 0.12, so that it stalls)
+        e = true if astray_from is None else \
+            astray_from[1] + wrong_map @ (q - astray_from[0]) + 0.02 * (k % 7)
+        qdot = ctrl.step(e, q, 0.1 * k)
+        if astray_from is not None and ctrl.phase == "EXPLORE":
+            astray_from = None  # the selection recovers
+            q_least = ctrl.least[1]
+        elif q_least is not None and not np.any(qdot):
+            return ctrl, q_least, q.copy()
+        q = q + 0.1 * qdot
+    raise AssertionError("no re-probe")
+
+
+def test_a_reprobe_where_the_error_grew_starts_back_where_it_was_least():
+    ctrl, q_least, q_probed = _astray_run(UVSConfig())
+    assert ctrl.stats["backtracks"] == 1 and "back to where" in ctrl.detail
+    assert np.max(np.abs(q_probed - q_least)) <= UVSConfig().probe_reach * UVSConfig().probe_delta
+    off, q_least_off, q_probed_off = _astray_run(UVSConfig(backtrack=0.0))
+    assert off.stats["backtracks"] == 0
+    assert np.max(np.abs(q_probed_off - q_least_off)) > 0.1  # probed from where it went astray
