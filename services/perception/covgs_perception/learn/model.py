@@ -106,11 +106,18 @@ class ModelConfig:
     # 0.8 raised ConAcc in every cell of the evaluation at the same Acc (perception README)
     vote: float = 0.8
     vote_radius: float = 8.0  # px in a 640 x 480 view: a pick within it is the same choice
+    # run time, > 0: the tool's part and the target's part of the picks are voted on each on
+    # their own, the target's with this share kept per frame and its choices held where they
+    # were picked (a target stands still before a fixed camera); 0: the whole instance is one
+    # vote, followed by the features' motion. 0.8 raised Acc in 7 of the 8 cells of the
+    # evaluation videos and the target's share in the frames of closed-loop trials (README)
+    target_vote: float = 0.8
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
-            "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius")
+            "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
+            "target_vote")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -130,8 +137,9 @@ def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
             raise ValueError(f"{key} must be a number, got {value!r}") from None
         if v < 0 or (kind is int and v < 1):
             raise ValueError(f"{key} must be {'>= 0' if kind is float else '>= 1'}, got {value!r}")
-        if key == "vote" and v >= 1:
-            raise ValueError(f"vote must be < 1 (the share of its votes a pick keeps), got {value!r}")
+        if key in ("vote", "target_vote") and v >= 1:
+            raise ValueError(f"{key} must be < 1 (the share of its votes a pick keeps), "
+                             f"got {value!r}")
         if key == "vote_radius" and v <= 0:
             raise ValueError(f"vote_radius must be > 0, got {value!r}")
         setattr(new, key, v)
@@ -261,7 +269,8 @@ class TaskModel:
                                 instances=cfg.run_instances)
         self._previous: dict[str, tuple[float | None, np.ndarray]] = {}
         self._picks: dict[str, list[_Pick | None]] = {}  # camera -> last choice per constraint
-        self._votes: dict[tuple[str, int], VoteFilter] = {}  # (camera, constraint) -> filter
+        # (camera, constraint) or, voting by part, (camera, constraint, part) -> filter
+        self._votes: dict[tuple[str, int] | tuple[str, int, int], VoteFilter] = {}
 
     def set_run_time(self, **values: Any) -> None:
         """Change fields of :data:`RUN_TIME` (the pruning sizes, ``stick``...) of a loaded model
@@ -343,21 +352,36 @@ class TaskModel:
                     a[list(g)] = a[idx]
         return inst, now
 
-    def _voted(self, feats: Features, camera: str, index: int, pick: np.ndarray | None
-               ) -> np.ndarray | None:
+    def _voted(self, feats: Features, camera: str, index: int, pick: np.ndarray | None,
+               groups: tuple[tuple[int, ...], ...]) -> np.ndarray | None:
         """With ``vote`` on: this frame's top-1 ``pick`` (k, 2) of constraint ``index`` into the
         camera's :class:`~covgs_perception.learn.temporal.VoteFilter`, its output (k, 2) out
         (followed between frames by the features' own motion, within twice ``vote_radius``).
-        None with ``vote`` off."""
+        With ``target_vote`` on, each of the ``groups`` (the tool's part, the target's part) has
+        a filter of its own. None with ``vote`` off, or when a part has no choice."""
         if self.cfg.vote <= 0:
             return None
         radius = self.cfg.vote_radius * _px_scale(feats)
-        vf = self._votes.get((camera, index))
-        if vf is None:
-            vf = self._votes[(camera, index)] = VoteFilter(self.cfg.vote, radius)
         flow = None if feats.xy_before is None else feature_flow(feats.xy, feats.xy_before,
                                                                   2.0 * radius)
-        return vf.update(pick, flow)
+        if self.cfg.target_vote <= 0:
+            parts: list[tuple[list[int] | None, float]] = [(None, self.cfg.vote)]
+        else:
+            parts = [(list(g), self.cfg.vote if gi == 0 else self.cfg.target_vote)
+                     for gi, g in enumerate(groups)]
+        out = np.full((sum(len(g) for g in groups), 2), np.nan)
+        for gi, (nodes, decay) in enumerate(parts):
+            key = (camera, index) if nodes is None else (camera, index, gi)
+            vf = self._votes.get(key)
+            if vf is None:
+                # a target's choices stand still: the flow around it, near the tool, is the
+                # tool's motion, and following it drags the target's choice along with the tool
+                vf = self._votes[key] = VoteFilter(decay, radius, follow=nodes is None or gi == 0)
+            mine = None if pick is None else pick if nodes is None else pick[nodes]
+            part = vf.update(mine, flow)  # every part's filter sees every frame
+            if part is not None:
+                out[slice(None) if nodes is None else nodes] = part
+        return out if np.isfinite(out).all() else None
 
     @torch.inference_mode()
     def select_features(self, feats: Features, camera: str = "", top_p: int = 1,
@@ -386,7 +410,7 @@ class TaskModel:
                                      image=image)
             b, z = fn.score(h0, coords, cand)
             if len(b) == 0:
-                self._voted(feats, camera, ci, None)
+                self._voted(feats, camera, ci, None, fn.struct.groups)
                 k, d = fn.struct.n_nodes, self.cfg.z_dim
                 out.append(Selection(c, camera, np.zeros((0, k), np.int64),
                                      np.zeros((0, k, 2)), np.zeros(0), np.zeros((0, d)),
@@ -406,7 +430,7 @@ class TaskModel:
             top = torch.topk(p, min(top_p, len(p))).indices.numpy()
             inst = cand.inst[top]
             px = graphs.orient_lines(feats.xy[inst], c.kind)
-            voted = self._voted(feats, camera, ci, px[0])
+            voted = self._voted(feats, camera, ci, px[0], groups)
             if voted is not None:
                 px = px.copy()
                 px[0] = voted

@@ -7,7 +7,8 @@ instead the choice the selector made *most often lately*, followed from frame to
 other picks come and go:
 
 - every choice seen lately is a *hypothesis*: its nodes' pixels and its votes;
-- each frame, every hypothesis moves with the image (``flow``), its votes decay by ``decay``,
+- each frame, every hypothesis moves with the image (``flow``; not with ``follow=False``, for
+  the choices of a target that stands still before a fixed camera), its votes decay by ``decay``,
   and the frame's top-1 pick adds one vote to the hypothesis it matches (each node within
   ``radius`` pixels; the pick's own pixels replace the followed ones, so following does not
   drift) or starts a new one;
@@ -45,7 +46,8 @@ class VoteFilter:
     Shapes: picks and outputs (k, 2) pixels in graph-node order, k fixed per filter.
     """
 
-    def __init__(self, decay: float, radius: float, max_hypotheses: int = 8) -> None:
+    def __init__(self, decay: float, radius: float, max_hypotheses: int = 8,
+                 follow: bool = True) -> None:
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"decay must be in [0, 1), got {decay}")
         if radius <= 0:
@@ -53,6 +55,7 @@ class VoteFilter:
         self.decay = float(decay)
         self.radius = float(radius)
         self.max_hypotheses = int(max_hypotheses)
+        self.follow = follow  # False: the choices stand still between frames (a fixed target)
         self.hypotheses: list[Hypothesis] = []
         self._current: Hypothesis | None = None
 
@@ -66,7 +69,7 @@ class VoteFilter:
         Returns the filtered choice (k, 2), None when there is none."""
         if flow is None:
             self.reset()
-        elif self.hypotheses:
+        elif self.hypotheses and self.follow:
             self._follow(flow)
         for h in self.hypotheses:
             h.votes *= self.decay

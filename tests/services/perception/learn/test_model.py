@@ -99,7 +99,7 @@ def test_the_vote_sends_the_choice_made_most_often_lately_followed_as_the_scene_
     frames = iter(SynthDataset("A", 1).frames(0))
     img = np.ascontiguousarray(next(frames).images["cam0"])
     m = _model(False, stick=0.0)
-    m.set_run_time(vote=0.8)
+    m.set_run_time(vote=0.8, target_vote=0.0)  # the whole instance one vote
     assert m.keeps_history
     first = None
     for i in range(5):  # the same choice five frames running
@@ -119,6 +119,25 @@ def test_the_vote_sends_the_choice_made_most_often_lately_followed_as_the_scene_
         np.testing.assert_allclose(flipped[0][ci], f + [3.0, 0.0], atol=3.0)
         if changed[ci]:  # ...until the new one has been picked for long enough
             np.testing.assert_allclose(flipped[-1][ci], afresh[ci], atol=1e-4)
+
+
+def test_the_target_vote_votes_each_part_on_its_own_and_holds_the_target_still() -> None:
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+    m = _model(False, stick=0.0)
+    m.set_run_time(vote=0.8, target_vote=0.9)
+    for i in range(3):
+        got = _pixels(m, np.ascontiguousarray(np.roll(img, i, axis=1)), 1.0 + 0.1 * i)
+    for ci, fn in enumerate(m._fns):
+        tool_nodes, target_nodes = (list(g) for g in fn.struct.groups)
+        tool, target = m._votes[("cam0", ci, 0)], m._votes[("cam0", ci, 1)]
+        assert (tool.decay, tool.follow) == (0.8, True)
+        assert (target.decay, target.follow) == (0.9, False)
+        assert ("cam0", ci) not in m._votes
+        # what the block carries is each part's current choice
+        np.testing.assert_array_equal(got[ci][tool_nodes], tool._current.xy)
+        np.testing.assert_array_equal(got[ci][target_nodes], target._current.xy)
+    with pytest.raises(ValueError, match="target_vote must be < 1"):
+        m.set_run_time(target_vote=1)
 
 
 def _parts(pixels: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:

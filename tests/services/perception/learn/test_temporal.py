@@ -59,6 +59,26 @@ def test_held_choices_move_with_the_image_and_are_forgotten_when_lost() -> None:
     assert len(vf.hypotheses) == 1
 
 
+def test_a_still_filter_holds_its_choices_where_they_were_picked() -> None:
+    """A fixed target's part: the flow near it is the tool's, passing over it."""
+    target = A[1:]
+
+    def right_5(points: np.ndarray) -> np.ndarray:
+        return np.asarray(points) + [5.0, 0.0]
+
+    held, followed = VoteFilter(0.8, 8.0, follow=False), VoteFilter(0.8, 8.0)
+    for vf in (held, followed):
+        for _ in range(5):
+            vf.update(target, still)
+    for _ in range(3):  # no picks while the tool passes over it (hidden)
+        out_held, out_followed = held.update(None, right_5), followed.update(None, right_5)
+    np.testing.assert_array_equal(out_held, target)
+    np.testing.assert_allclose(out_followed, target + [15.0, 0.0])  # dragged along
+    # a frame without flow is still another video: the still filter starts afresh too
+    np.testing.assert_array_equal(held.update(B[1:] + 50.0, None), B[1:] + 50.0)
+    assert len(held.hypotheses) == 1
+
+
 def test_unrelated_frames_start_afresh_and_votes_fade() -> None:
     vf = VoteFilter(decay=0.5, radius=8.0)
     for _ in range(5):
