@@ -364,23 +364,23 @@ class TaskModel:
         radius = self.cfg.vote_radius * _px_scale(feats)
         flow = None if feats.xy_before is None else feature_flow(feats.xy, feats.xy_before,
                                                                   2.0 * radius)
-        if self.cfg.target_vote <= 0:
-            parts: list[tuple[list[int] | None, float]] = [(None, self.cfg.vote)]
-        else:
-            parts = [(list(g), self.cfg.vote if gi == 0 else self.cfg.target_vote)
-                     for gi, g in enumerate(groups)]
-        out = np.full((sum(len(g) for g in groups), 2), np.nan)
-        for gi, (nodes, decay) in enumerate(parts):
-            key = (camera, index) if nodes is None else (camera, index, gi)
+        k = sum(len(g) for g in groups)
+        # (key, nodes, decay, followed by the flow): the whole instance, or each part
+        parts: list[tuple[tuple[str, int] | tuple[str, int, int], list[int], float, bool]] = (
+            [((camera, index), list(range(k)), self.cfg.vote, True)]
+            if self.cfg.target_vote <= 0 else
+            # a target's choices stand still: the flow around it, once the tool is near, is the
+            # tool's motion, and following it would drag the target's choice along with the tool
+            [((camera, index, 0), list(groups[0]), self.cfg.vote, True),
+             ((camera, index, 1), list(groups[1]), self.cfg.target_vote, False)])
+        out = np.full((k, 2), np.nan)
+        for key, nodes, decay, follow in parts:
             vf = self._votes.get(key)
             if vf is None:
-                # a target's choices stand still: the flow around it, near the tool, is the
-                # tool's motion, and following it drags the target's choice along with the tool
-                vf = self._votes[key] = VoteFilter(decay, radius, follow=nodes is None or gi == 0)
-            mine = None if pick is None else pick if nodes is None else pick[nodes]
-            part = vf.update(mine, flow)  # every part's filter sees every frame
+                vf = self._votes[key] = VoteFilter(decay, radius, follow=follow)
+            part = vf.update(None if pick is None else pick[nodes], flow)  # each sees each frame
             if part is not None:
-                out[slice(None) if nodes is None else nodes] = part
+                out[nodes] = part
         return out if np.isfinite(out).all() else None
 
     @torch.inference_mode()
