@@ -30,7 +30,7 @@ Output (``--json OUT``)::
       "final_angle_deg": {...}, "selection_right": {kind: share}, "details": [{"trial", "seed",
       "success", "phase", "steps", "sim_time", "wall_time", "distance_m", "radius_m",
       "angle_deg", "strike_angle_deg", "first_success_step", "detail", "kicks", "error_norms",
-      "phases", "selection_right"}, ...]}, ...]}
+      "phases", "selection_right", "selection_series"}, ...]}, ...]}
 
 ``error_norms[k]`` / ``phases[k]``: the controller's ``ControllerState.error_norm`` (the
 normalised error's norm; a baseline reports its own measure) and phase for the frame ``k``
@@ -39,7 +39,9 @@ where the controller published none (or a NaN norm). ``selection_right``: with a
 source, per constraint kind the share of the trial's error frames whose selected features were
 right in every camera, judged against the truth of the same frame
 (:func:`covgs_shared.judge.correct`, the test of the selection evaluation); a hammer's record
-holds the mean over its trials.
+holds the mean over its trials. ``selection_series[kind]``: per step as ``error_norms``,
+``right`` (1/0), ``error`` (that constraint's error norm over the cameras, in its own units:
+pixels, sines) and ``score`` (the least top-1 selection score over the cameras).
 """
 
 from __future__ import annotations
@@ -234,6 +236,9 @@ class Watcher:
         self.specs: dict[str, ConstraintSpec] = {}  # constraint name -> spec; empty: no judging
         self.Ks: dict[str, np.ndarray] = {}
         self.right: dict[int, dict[str, bool]] = {}
+        # frame -> {constraint kind: (the error's norm over the cameras, in its own units
+        # (pixels, sines), the least top-1 score over the cameras)}
+        self.sizes: dict[int, dict[str, tuple[float, float]]] = {}
         self._unjudged: dict[int, GeometricError] = {}
         self._subs = [
             session.declare_subscriber(keys.sim_truth, self._cb(Truth, self._on_truth)),
@@ -286,16 +291,23 @@ class Watcher:
 
     def _judge(self, e: GeometricError, t: Truth) -> None:
         right: dict[str, bool] = {}
+        sq: dict[str, float] = {}
+        score: dict[str, float] = {}
         for b in e.blocks:
             spec = self.specs.get(b.name)
             if spec is None or b.camera not in self.Ks or b.camera not in t.points_px:
                 continue
             ok = correct(spec, b.pixels, t, b.camera, self.Ks[b.camera])
             right[b.kind] = right.get(b.kind, True) and ok
+            sq[b.kind] = sq.get(b.kind, 0.0) + float(np.sum(np.square(b.error)))
+            top = float(b.scores[0]) if b.scores.size else math.nan
+            score[b.kind] = min(score.get(b.kind, math.inf), top)
         self.right[e.image_seq] = right
+        self.sizes[e.image_seq] = {k: (math.sqrt(v), score[k]) for k, v in sq.items()}
         if len(self.right) > 4096:
             for k in sorted(self.right)[:-2048]:
                 del self.right[k]
+                self.sizes.pop(k, None)
 
     def _on_command(self, c: JointCommand) -> None:
         if c.source != KICK_SOURCE:
@@ -333,6 +345,24 @@ def step_series(states: list[ControllerState], f0: int,
     return norms, phases
 
 
+def selection_series(right: dict[int, dict[str, bool]], sizes: dict[int, dict[str, tuple[float, float]]],
+                     f0: int, last: int) -> dict[str, dict[str, list[float | None]]]:
+    """Per constraint kind, ``{"right", "error", "score"}`` per frame ``f0..last`` (None where
+    the frame's selection was not judged); see :class:`TrialResult`."""
+    n = max(0, last - f0 + 1)
+    kinds = sorted({k for f in range(f0, last + 1) for k in right.get(f, {})})
+    out: dict[str, dict[str, list[float | None]]] = {
+        k: {"right": [None] * n, "error": [None] * n, "score": [None] * n} for k in kinds}
+    for i in range(n):
+        for k, ok in right.get(f0 + i, {}).items():
+            out[k]["right"][i] = float(ok)
+            size = sizes.get(f0 + i, {}).get(k)
+            if size is not None:
+                out[k]["error"][i] = size[0] if math.isfinite(size[0]) else None
+                out[k]["score"][i] = size[1] if math.isfinite(size[1]) else None
+    return out
+
+
 # ---------------------------------------------------------------------------- trials
 
 
@@ -357,6 +387,9 @@ class TrialResult:
     # per constraint kind, the share of the trial's error frames whose selection was right in
     # every camera (covgs_shared.judge); empty without an error source
     selection_right: dict[str, float] = field(default_factory=dict)
+    # per constraint kind, per step as error_norms: {"right": 1/0, "error": the error's norm in
+    # its own units (pixels, sines), "score": the top-1 selection score} (None: not judged)
+    selection_series: dict[str, dict[str, list[float | None]]] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -523,6 +556,7 @@ class TrialRunner:
                 kinds = sorted({kind for r in judged for kind in r})
                 selection_right = {kind: float(np.mean([r[kind] for r in judged if kind in r]))
                                    for kind in kinds}
+                series = selection_series(self.watch.right, self.watch.sizes, f0, end.frame_id)
         finally:
             self.services.stop("controller")
         err = trial_errors(end)
@@ -533,7 +567,7 @@ class TrialRunner:
             wall_time=time.monotonic() - wall0, distance_m=err.distance_m, radius_m=err.radius_m,
             angle_deg=err.angle_deg, strike_angle_deg=err.strike_angle_deg,
             first_success_step=first_ok, detail=detail, kicks=self._kicks, error_norms=norms, phases=phases,
-            selection_right=selection_right,
+            selection_right=selection_right, selection_series=series,
         )
 
 

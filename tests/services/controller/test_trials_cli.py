@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 
+import numpy as np
 import pytest
 from covgs_shared.task import load_task
 
@@ -42,6 +43,15 @@ def test_trials_with_the_oracle_report_success_per_hammer(tmp_path):
     # every frame's selection judged against its truth: the oracle's is the truth
     assert d["selection_right"] == {"line_to_line": 1.0, "point_to_point": 1.0}
     assert res["selection_right"] == d["selection_right"]
+    # and per step: right, the constraint's own error (pixels for PP), the top-1 score
+    series = d["selection_series"]
+    assert set(series) == {"line_to_line", "point_to_point"}
+    pp = series["point_to_point"]
+    assert all(len(v) == d["steps"] + 1 for v in pp.values())
+    judged = [i for i, r in enumerate(pp["right"]) if r is not None]
+    assert len(judged) >= d["steps"] - 2 and all(pp["right"][i] == 1.0 for i in judged)
+    assert pp["error"][judged[0]] > 20.0 > 2.0 > pp["error"][judged[-1]]  # pixels, both cameras
+    assert all(pp["score"][i] == 1.0 for i in judged)  # the oracle is sure
     assert "selection right: LL 100% PP 100%" in run.stdout
 
 
@@ -54,7 +64,7 @@ def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
     task = load_task("hammering")
     w = Watcher.__new__(Watcher)  # the judging part only: no session
     w.specs = {c.name: c for c in task.constraints}
-    w.Ks, w.right, w._unjudged, w.truths = {"left": K, "right": K}, {}, {}, {}
+    w.Ks, w.right, w.sizes, w._unjudged, w.truths = {"left": K, "right": K}, {}, {}, {}, {}
     truth = make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0])
     truth.radii.update({"nail.top": 0.003, "hammer.head_axis": 0.015, "nail.axis": 0.003})
     right = oracle_error(task, truth)
@@ -64,6 +74,23 @@ def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
     wrong.blocks[2].pixels = wrong.blocks[2].pixels + 60.0  # the right camera's PP, elsewhere
     w._judge(wrong, truth)
     assert w.right[truth.frame_id] == {"point_to_point": False, "line_to_line": True}
+    # the PP error's size over both cameras, in pixels: the moved pick's share is its 60 px
+    pp_px, _ = w.sizes[truth.frame_id]["point_to_point"]
+    assert pp_px == pytest.approx(float(np.linalg.norm(np.concatenate(
+        [b.error for b in wrong.blocks if b.kind == "point_to_point"]))))
+
+
+def test_selection_series_lines_the_judged_frames_up_by_step():
+    from covgs_controller.trials import selection_series
+
+    right = {10: {"point_to_point": True}, 12: {"point_to_point": False, "line_to_line": True}}
+    sizes = {10: {"point_to_point": (30.0, 0.9)},
+             12: {"point_to_point": (5.0, 0.4), "line_to_line": (0.1, float("nan"))}}
+    s = selection_series(right, sizes, f0=10, last=13)
+    assert s["point_to_point"] == {"right": [1.0, None, 0.0, None], "error": [30.0, None, 5.0, None],
+                                   "score": [0.9, None, 0.4, None]}
+    assert s["line_to_line"] == {"right": [None, None, 1.0, None], "error": [None, None, 0.1, None],
+                                 "score": [None, None, None, None]}  # NaN is not JSON
 
 
 def test_step_series_takes_the_first_state_of_each_frame():
