@@ -26,16 +26,16 @@ controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motion
 
        J <- J + alpha * (dE - J dq) dq^T / (dq^T dq),   alpha in (0, 1]
 
-   With ``alpha = 1`` the new J maps ``dq`` exactly to ``dE``. An update that makes
-   ``cond(J)`` exceed the limit is rolled back (the last well-conditioned J is kept); the
-   condition is taken over the task's rank r, the singular values that exploration found above
-   ``rcond`` of the largest (stereo pixel errors of one 3-D point span fewer dimensions than
-   they have components). Several roll-backs in a row, an error growing for several frames
-   in a row, or one that fell by less than ``stall_drop`` over ``stall_frames`` frames
-   trigger a new exploration. When ``||E||`` is then over ``backtrack`` times the least
-   ``||E||`` servoing reached in the episode, the arm first goes back to the joints where that
-   was and explores there: the steps that made it worse (a wrong selection that lasted, which
-   led the arm astray) are undone, as in a line search.
+   With ``alpha = 1`` the new J maps ``dq`` exactly to ``dE``. An update that makes ``cond(J)``
+   exceed the limit is rolled back (the last well-conditioned J is kept); the condition is
+   taken over the task's rank r, the singular values that exploration found above ``rcond`` of
+   the largest (stereo pixel errors of one 3-D point span fewer dimensions than they have
+   components). Several roll-backs in a row, an error growing for several frames in a row, or
+   one that fell by less than ``stall_drop`` over ``stall_frames`` frames (the medians of the
+   window's first and last quarters) trigger a new exploration. When ``||E||`` is then over
+   ``backtrack`` times the least ``||E||`` servoing reached in the episode, the arm first goes
+   back to the joints where that was and explores there: the steps that made it worse (a wrong
+   selection that lasted, which led the arm astray) are undone, as in a line search.
 3. Control law, a velocity command over the free joints f::
 
        q_dot_f = -lambda * J_f^#(E) + (I - J_f^+ J_f) * k_null * z(q)
@@ -287,6 +287,7 @@ class UVSConfig:
     diverge_factor: float = 2.0  # a re-probe when |E| grew diverge_frames frames in a row
     diverge_frames: int = 5  # to over diverge_factor times its best: J no longer fits
     stall_frames: int = 40  # a re-probe when |E| fell less than stall_drop over this many frames
+    # (the medians of the window's first and last quarters)
     stall_drop: float = 0.1
     max_explorations: int = 4
     # a re-probe where |E| is over backtrack times the least |E| of the episode first moves the
@@ -607,8 +608,8 @@ class UVSController:
             self._least, self._q_least = norm, q.copy()
         last = self._recent[-1] if self._recent else math.inf
         self._growing = self._growing + 1 if norm > last else 0
-        stalled = len(self._recent) == self._recent.maxlen and norm > (1.0 - cfg.stall_drop) * self._recent[0]
         self._recent.append(norm)
+        stalled = self._stalled()
         if norm > cfg.tolerance:
             if self._growing >= cfg.diverge_frames and norm > cfg.diverge_factor * self._best:
                 return self._start_explore((e, q), f"re-probe: error grew to {norm:.3g}")
@@ -629,6 +630,18 @@ class UVSController:
                                 rcond=cfg.rcond, q=q, lower=self.lower, upper=self.upper,
                                 null_gain=cfg.null_gain, dt=self.period,
                                 margin=cfg.limit_margin, zone=cfg.limit_zone)
+
+    def _stalled(self) -> bool:
+        """Did |E| fall by less than ``stall_drop`` over the last ``stall_frames`` frames? The
+        median of the window's newest quarter against that of its oldest quarter: one frame
+        at each end would make a learned error, which jitters by half its size from frame to
+        frame, look stalled about half the time even while it falls."""
+        cfg = self.cfg
+        if len(self._recent) < cfg.stall_frames:
+            return False
+        k = max(1, cfg.stall_frames // 4)
+        window = list(self._recent)
+        return float(np.median(window[-k:])) > (1.0 - cfg.stall_drop) * float(np.median(window[:k]))
 
     def _fault(self, why: str) -> np.ndarray:
         self.phase = PHASE_FAULT

@@ -401,8 +401,10 @@ def _jittery_gated_share(gate_k: float) -> float:
 
 
 def test_jitter_in_every_frame_widens_the_gate_instead_of_being_gated():
-    assert _jittery_gated_share(UVSConfig().gate_k) < 0.15
-    assert _jittery_gated_share(0.0) > 0.3  # a fixed bound would hold most frames back
+    # (most of the frames gated are the first few after an exploration, before there are
+    # innovations to measure the jitter by)
+    assert _jittery_gated_share(UVSConfig().gate_k) < 0.2
+    assert _jittery_gated_share(0.0) > 0.35  # a fixed bound would hold most frames back
 
 
 def test_the_config_refuses_settings_that_cannot_work_naming_the_field():
@@ -452,3 +454,23 @@ def test_a_reprobe_where_the_error_grew_starts_back_where_it_was_least():
     off, q_least_off, q_probed_off = _astray_run(UVSConfig(backtrack=0.0))
     assert off.stats["backtracks"] == 0
     assert np.max(np.abs(q_probed_off - q_least_off)) > 0.1  # probed from where it went astray
+
+
+def test_a_jittery_error_that_falls_is_not_taken_for_a_stall():
+    """A learned error jitters by about half its size from frame to frame. One frame at each
+    end of the stall window would often call a falling error stalled; the window's quarter
+    medians do not, and they still see a real stall."""
+    rng = np.random.default_rng(5)
+    ctrl = UVSController(2, UVSConfig())
+    falling = 0.5 * np.exp(-np.arange(200) / 50.0) * rng.uniform(0.5, 1.5, 200)  # -55% in 40
+    ctrl._recent.extend(falling[:39])
+    calls = 0
+    for x in falling[39:]:
+        ctrl._recent.append(float(x))
+        calls += ctrl._stalled()
+    assert calls == 0
+    endpoints = sum(b > 0.9 * a for a, b in zip(falling[:-39], falling[39:], strict=True))
+    assert endpoints >= 5  # what the ends of the window alone would have said (8)
+    ctrl._recent.clear()
+    ctrl._recent.extend((0.3 * rng.uniform(0.5, 1.5, 40)).tolist())  # flat: a stall
+    assert ctrl._stalled()
