@@ -345,6 +345,15 @@ def step_series(states: list[ControllerState], f0: int,
     return norms, phases
 
 
+def last_in_time(truths: dict[int, Truth], t0: Truth, max_sim_time: float) -> Truth | None:
+    """The newest frame of the trial that began with ``t0`` whose simulated time is within
+    ``max_sim_time``. A trial stopped by the limit is judged there: the frame after it, which
+    the command in flight when the limit was reached has already made, is over the limit."""
+    inside = [t for t in truths.values()
+              if t.frame_id >= t0.frame_id and t.stamp - t0.stamp <= max_sim_time + 1e-6]
+    return max(inside, key=lambda t: t.frame_id) if inside else None
+
+
 def selection_series(right: dict[int, dict[str, bool]], sizes: dict[int, dict[str, tuple[float, float]]],
                      f0: int, last: int) -> dict[str, dict[str, list[float | None]]]:
     """Per constraint kind, ``{"right", "error", "score"}`` per frame ``f0..last`` (None where
@@ -542,8 +551,9 @@ class TrialRunner:
             with self.watch.cond:
                 if final is not None and final.error_seq in self.watch.truths:
                     end = self.watch.truths[final.error_seq]
-                else:
-                    end = self.watch.latest_truth or t0
+                else:  # the time limit (or the wall clock): the last frame within the limit
+                    end = last_in_time(self.watch.truths, t0, ns.max_sim_time) \
+                        or self.watch.latest_truth or t0
                 for k in sorted(k for k in self.watch.truths if k > checked):
                     if first_ok is None and trial_errors(self.watch.truths[k]).success(ns.max_angle):
                         first_ok = k - f0

@@ -147,3 +147,19 @@ def test_trials_with_trajectory_replay_instead_of_the_controller(tmp_path):
     assert d["phase"] == "CONVERGED" and d["detail"].startswith("end of trajectory")
     assert len(d["error_norms"]) == d["steps"] + 1 and "SERVO" in d["phases"]
     assert not (tmp_path / "logs" / "oracle.log").exists()
+
+
+def test_a_trial_stopped_by_the_time_limit_is_judged_on_its_last_frame_within_it():
+    from covgs_controller.trials import last_in_time
+
+    from tests.services.controller.test_oracle_metrics import make_truth
+
+    def at(frame: int, stamp: float):
+        t = make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0], frame_id=frame)
+        t.stamp = stamp
+        return t
+
+    t0 = at(100, 5.0)
+    truths = {k: at(k, 5.0 + 0.1 * (k - 100)) for k in range(90, 402)}  # 90..99: the trial before
+    assert last_in_time(truths, t0, 30.0).frame_id == 400  # 30.0 s in; 401 is 30.1 s
+    assert last_in_time({k: truths[k] for k in range(90, 100)}, t0, 30.0) is None
