@@ -633,9 +633,9 @@ class UVSController:
 
     def _stalled(self) -> bool:
         """Did |E| fall by less than ``stall_drop`` over the last ``stall_frames`` frames? The
-        median of the window's newest quarter against that of its oldest quarter: one frame
-        at each end would make a learned error, which jitters by half its size from frame to
-        frame, look stalled about half the time even while it falls."""
+        median of the window's newest quarter against that of its oldest quarter: with one
+        frame at each end, a learned error, which jitters by half its size from frame to frame,
+        looks stalled now and then even while it falls."""
         cfg = self.cfg
         if len(self._recent) < cfg.stall_frames:
             return False
