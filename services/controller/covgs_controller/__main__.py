@@ -57,6 +57,13 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="the gate: off by more than this (normalised) ...")
     p.add_argument("--gate-rel", type=float, default=d.gate_rel,
                    help="... plus this times the predicted change")
+    p.add_argument("--secant-skips-jumps", action=argparse.BooleanOptionalAction,
+                   default=d.secant_skips_jumps,
+                   help="a jump of the error believed after --gate-frames (a new selection) "
+                        "makes no Broyden secant in its rows")
+    p.add_argument("--trust-ref", type=float, default=d.trust_ref,
+                   help="per-component trust: gain factor 1 / (1 + (s / REF)^2), s the RMS of the "
+                        "component's recent innovations (normalised units; 0: off)")
     p.add_argument("--backtrack", type=float, default=d.backtrack,
                    help="a re-probe where |E| is over this times the episode's least first moves "
                         "back to where that was (0: off)")
@@ -89,7 +96,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
                         cond_max=ns.cond_max, max_step=ns.max_step, max_velocity=ns.max_velocity,
                         null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
                         gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,
-                        backtrack=ns.backtrack)
+                        backtrack=ns.backtrack, trust_ref=ns.trust_ref,
+                        secant_skips_jumps=ns.secant_skips_jumps)
     except ValueError as exc:  # the field's flag is its name with dashes
         name = str(exc).split()[0]
         print(f"{prog}: --{name.replace('_', '-')}{str(exc)[len(name):]}", file=sys.stderr)

@@ -22,7 +22,10 @@ controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motion
    ``gate_frames - 1`` frames in a row (a lasting jump is believed). The bound is never under
    ``gate_k`` robust standard deviations (1.4826 median |r|) of the last ``gate_window``
    innovations ``r = E - E_pred``, so a source that jitters in every frame is gated only for
-   jumps beyond its jitter::
+   jumps beyond its jitter. When a held component is measured again (the jump lasted and is
+   believed), its row makes no secant on that frame (``secant_skips_jumps``): the difference
+   between the last stand-in and the measurement is the jump, a new selection, and
+   ``|jump| / |dq|`` is no slope::
 
        J <- J + alpha * (dE - J dq) dq^T / (dq^T dq),   alpha in (0, 1]
 
@@ -47,7 +50,9 @@ controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motion
    ``rcond * s_max`` are dropped. Where joints are redundant (n > rank) the second term moves
    the arm in the estimated null space away from its joint limits (``z = -grad H``, H a cost
    that is zero in the middle of each joint's range and grows in the outer ``limit_zone``;
-   Liegeois 1977). Joint clamping: a joint whose next step would cross its limit is taken out
+   Liegeois 1977). Optionally (``trust_ref`` > 0) E is first scaled component-wise by
+   :func:`trust_gains`, down for a component that followed J's predictions badly of late.
+   Joint clamping: a joint whose next step would cross its limit is taken out
    of f and the rest re-solved. The result is scaled down as a whole (direction kept) to the
    per-joint speed limits and a maximum joint step per control period, then clipped so that
    no joint leaves its limits.
@@ -139,6 +144,26 @@ def robust_sigma(samples: np.ndarray) -> float:
         return 0.0
     mad = np.median(np.abs(x - np.median(x, axis=0)), axis=0)
     return float(np.linalg.norm(1.4826 * mad))
+
+
+def trust_gains(innovations: np.ndarray, ref: float) -> np.ndarray:
+    """Per-component gain factors ``g_i = 1 / (1 + (s_i / ref)^2)`` from how well the error
+    followed the Jacobian's predictions: ``s_i`` is the RMS of component i's recent
+    innovations ``|E - E_pred|``.
+
+    A component that moves as J predicts (an oracle error, a selection that holds) keeps
+    ``g ~ 1``; one whose selection keeps jumping to other features has large innovations and
+    is driven gently, so that the arm, which integrates ``-g E`` over the frames, averages its
+    jumps out instead of following each one (and dragging the components it couples to with
+    them). RMS, not the median: a selection that holds for four frames and jumps on the fifth
+    has a median innovation of nearly zero. All ones for ``ref <= 0`` or fewer than five
+    frames. Shapes: innovations (k, m) -> (m,).
+    """
+    r = np.asarray(innovations, dtype=np.float64)
+    if ref <= 0 or r.ndim != 2 or r.shape[0] < 5:
+        return np.ones(r.shape[-1] if r.ndim == 2 else 0)
+    s = np.sqrt(np.mean(r * r, axis=0))
+    return 1.0 / (1.0 + (s / ref) ** 2)
 
 
 def task_rank(J: np.ndarray, rcond: float) -> int:
@@ -305,6 +330,15 @@ class UVSConfig:
     # is not gated for its jitter, only for jumps beyond it
     gate_k: float = 3.0
     gate_window: int = 20
+    # per-component trust (trust_gains): q_dot = -lambda J^#(g * E), g_i = 1 / (1 + (s_i /
+    # trust_ref)^2) with s_i the RMS of the last gate_window innovations; the progress tests
+    # (stall, growth, the least |E|) then read |g * E|. 0: off (g = 1). 0.1 was no better in
+    # the learned trials (README), so it is off
+    trust_ref: float = 0.0
+    # a row held by the gate and then measured again makes no secant on that frame (the jump
+    # believed is a new selection). Learned trials, seed 900: mean distance 108 -> 70 mm; the
+    # oracle's trials are the same to the step (README)
+    secant_skips_jumps: bool = True
     sigma0: float = 0.02
     mu_max: float = 0.02
     max_step: float = 0.1  # rad per control period, any joint
@@ -321,7 +355,7 @@ class UVSConfig:
         for name in ("probe_frames", "noise_frames", "gate_window"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k", "backtrack"):
+        for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k", "backtrack", "trust_ref"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -402,6 +436,10 @@ class UVSController:
         self._explorations = 0
         self._least = math.inf  # the least gated |E| of the episode (servoing), and where
         self._q_least: np.ndarray | None = None
+        self.gains = np.ones(0)  # the last servo step's trust_gains (m,)
+        self._held = np.zeros(0, dtype=bool)  # components the gate held this frame
+        self._jumped = np.zeros(0, dtype=bool)  # measured now after being held: no secant
+        self._norm_w = math.inf  # |g * E| of the last servo step, ungated (backtrack test)
 
     @property
     def condition(self) -> float:
@@ -455,7 +493,7 @@ class UVSController:
         self.detail = why
         start = None
         if (self.cfg.backtrack > 0 and self._q_least is not None
-                and self.error_norm > self.cfg.backtrack * self._least):
+                and self._norm_w > self.cfg.backtrack * self._least):
             start = self._q_least
             self.detail = f"{why}; back to where |E| was {self._least:.3g}"
             self.stats["backtracks"] += 1
@@ -555,25 +593,36 @@ class UVSController:
 
     def _gate(self, e: np.ndarray, q: np.ndarray) -> np.ndarray:
         """``e`` with its outlying components replaced by J's prediction from the last frame
-        (see :attr:`UVSConfig.gate_abs`); counts them in ``stats["gated"]``."""
+        (see :attr:`UVSConfig.gate_abs`); counts them in ``stats["gated"]``. Records the
+        innovation ``|e - E_pred|`` (for the gate's spread and :attr:`UVSConfig.trust_ref`)."""
         cfg = self.cfg
-        if cfg.gate_frames <= 0 or self._prev is None or self.J is None:
+        if self._prev is None or self.J is None:
             self._out = np.zeros(e.shape[0], dtype=np.int64)
+            self._jumped = np.zeros(e.shape[0], dtype=bool)
             return e
         step = self.J @ (q - self._prev[1])
         pred = self._prev[0] + step
         innovation = np.abs(e - pred)
-        bound = cfg.gate_abs + cfg.gate_rel * np.abs(step) + cfg.noise_factor * self.noise
-        if len(self._innovations) >= 5 and self._innovations[-1].shape == innovation.shape:
-            # |r| of zero-mean noise has median 0.6745 sigma: 1.4826 median |r| is sigma
-            spread = 1.4826 * np.median(np.stack(self._innovations), axis=0)
-            bound = np.maximum(bound, cfg.gate_k * spread)
+        if self._innovations and self._innovations[-1].shape != innovation.shape:
+            self._innovations.clear()
+        past = np.stack(self._innovations) if len(self._innovations) >= 5 else None
         self._innovations.append(innovation)
+        bound = cfg.gate_abs + cfg.gate_rel * np.abs(step) + cfg.noise_factor * self.noise
+        if past is not None:
+            # |r| of zero-mean noise has median 0.6745 sigma: 1.4826 median |r| is sigma
+            bound = np.maximum(bound, cfg.gate_k * 1.4826 * np.median(past, axis=0))
         out = innovation > bound
+        if cfg.gate_frames <= 0:
+            self._out = np.zeros(e.shape[0], dtype=np.int64)
+            self._jumped = np.zeros(e.shape[0], dtype=bool)
+            return e
         if self._out.shape != out.shape:
             self._out = np.zeros(e.shape[0], dtype=np.int64)
         self._out = np.where(out, self._out + 1, 0)
         held = out & (self._out < cfg.gate_frames)
+        # measured now, a stand-in before: the difference holds whatever jump was held back
+        self._jumped = ~held & (self._held if self._held.shape == held.shape else False)
+        self._held = held
         self.stats["gated"] += int(held.any())
         return np.where(held, pred, e)
 
@@ -582,10 +631,16 @@ class UVSController:
         cfg = self.cfg
         assert self.J is not None and self._J_good is not None
         raw_norm = self.error_norm
+        raw = e
         e = self._gate(e, q)
         if self._prev is not None:
             dq = q - self._prev[1]
             de = e - self._prev[0]
+            if cfg.secant_skips_jumps and self._jumped.shape == de.shape:
+                # a jump believed after gate_frames is a new selection, not a slope: a row
+                # whose last value was the gate's stand-in makes no secant (a held row has
+                # the prediction's zero residual anyway)
+                de = np.where(self._jumped, self.J @ dq, de)
             if float(np.linalg.norm(dq)) > cfg.broyden_min_step:
                 J_new = broyden_update(self.J, dq, de, cfg.broyden_alpha)
                 c_new = condition_number(J_new, self.rank)
@@ -602,7 +657,13 @@ class UVSController:
                     self._rollbacks = 0
         self._prev = (e, q)
 
-        norm = float(np.linalg.norm(e))
+        if cfg.trust_ref > 0 and len(self._innovations) >= 5:
+            self.gains = trust_gains(np.stack(self._innovations), cfg.trust_ref)
+        else:
+            self.gains = np.ones(e.shape[0])
+        ew = self.gains * e  # what the law drives and the progress tests judge
+        norm = float(np.linalg.norm(ew))
+        self._norm_w = float(np.linalg.norm(self.gains * raw))  # ungated, for the backtrack
         self._best = min(self._best, norm)
         if norm < self._least:
             self._least, self._q_least = norm, q.copy()
@@ -626,7 +687,7 @@ class UVSController:
             self.detail = f"left tolerance: |E| {raw_norm:.3g}"
         elif self.phase not in (PHASE_SERVO, PHASE_CONVERGED):
             self.phase = PHASE_SERVO
-        return control_velocity(self.J, e, cfg.gain, sigma0=cfg.sigma0, mu_max=cfg.mu_max,
+        return control_velocity(self.J, ew, cfg.gain, sigma0=cfg.sigma0, mu_max=cfg.mu_max,
                                 rcond=cfg.rcond, q=q, lower=self.lower, upper=self.upper,
                                 null_gain=cfg.null_gain, dt=self.period,
                                 margin=cfg.limit_margin, zone=cfg.limit_zone)

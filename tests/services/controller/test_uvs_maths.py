@@ -20,6 +20,7 @@ from covgs_controller.uvs import (
     numerical_jacobian,
     robust_sigma,
     task_rank,
+    trust_gains,
 )
 
 
@@ -448,10 +449,12 @@ def _astray_run(cfg: UVSConfig) -> tuple[UVSController, np.ndarray, np.ndarray]:
 
 
 def test_a_reprobe_where_the_error_grew_starts_back_where_it_was_least():
-    ctrl, q_least, q_probed = _astray_run(UVSConfig())
+    # (the sawtooth's drops are held and then believed; without their secants J learns the
+    # wrong map too slowly to lead the arm astray, so they stay in here)
+    ctrl, q_least, q_probed = _astray_run(UVSConfig(secant_skips_jumps=False))
     assert ctrl.stats["backtracks"] == 1 and "back to where" in ctrl.detail
     assert np.max(np.abs(q_probed - q_least)) <= UVSConfig().probe_reach * UVSConfig().probe_delta
-    off, q_least_off, q_probed_off = _astray_run(UVSConfig(backtrack=0.0))
+    off, q_least_off, q_probed_off = _astray_run(UVSConfig(backtrack=0.0, secant_skips_jumps=False))
     assert off.stats["backtracks"] == 0
     assert np.max(np.abs(q_probed_off - q_least_off)) > 0.1  # probed from where it went astray
 
@@ -474,3 +477,65 @@ def test_a_jittery_error_that_falls_is_not_taken_for_a_stall():
     ctrl._recent.clear()
     ctrl._recent.extend((0.3 * rng.uniform(0.5, 1.5, 40)).tolist())  # flat: a stall
     assert ctrl._stalled()
+
+
+def _jump_while_moving(cfg: UVSConfig) -> tuple[UVSController, float, float, int]:
+    """A linear plant whose third component jumps by 0.3 for good while the arm is moving (the
+    selection moved to another feature). -> (controller, |J - A| just before, 8 frames after,
+    the frame it converged at)."""
+    rng = np.random.default_rng(1)
+    A = rng.normal(0.0, 0.5, (3, 7))
+    q = rng.uniform(-0.3, 0.3, 7)
+    ctrl = UVSController(7, cfg)
+    off = np.zeros(3)
+    before = after = math.nan
+    k0 = -1
+    for k in range(400):
+        if k0 < 0 and ctrl.phase == "SERVO" and ctrl.stats["broyden_updates"] >= 2:
+            off, before, k0 = np.array([0.0, 0.0, 0.3]), float(np.linalg.norm(ctrl.J - A)), k
+        qdot = ctrl.step(A @ q + off, q, 0.1 * k)
+        q = q + 0.1 * qdot
+        if k0 >= 0 and k == k0 + 8:
+            after = float(np.linalg.norm(ctrl.J - A))
+        if ctrl.phase == "CONVERGED":
+            return ctrl, before, after, k
+    raise AssertionError(f"no convergence: {ctrl.detail}")
+
+
+def test_a_believed_jump_makes_no_secant():
+    # the jump is believed after gate_frames (the error is followed), but the secant across it,
+    # |jump| / |dq|, is a new selection, not the slope: J stays what it was
+    ctrl, before, after, frames = _jump_while_moving(UVSConfig(secant_skips_jumps=True))
+    assert before < 1e-6 and after < 1e-6
+    plain, before, after, plain_frames = _jump_while_moving(UVSConfig(secant_skips_jumps=False))
+    assert before < 1e-6 and after > 1.0  # the jump's secant wrecked J (Broyden mends it
+    assert frames <= plain_frames  # in time: here 108 against 114 frames to converge)
+
+
+def test_trust_gains_follow_the_rms_of_the_innovations():
+    r = np.zeros((20, 3))
+    r[:, 1] = 0.1  # as large as ref: half the gain
+    r[::5, 2] = 0.5  # a selection that holds four frames and jumps on the fifth
+    g = trust_gains(r, ref=0.1)
+    np.testing.assert_allclose(g[:2], [1.0, 0.5])
+    assert g[2] < 0.25  # its median innovation is 0, its RMS is not
+    np.testing.assert_array_equal(trust_gains(r, ref=0.0), np.ones(3))
+    np.testing.assert_array_equal(trust_gains(r[:4], ref=0.1), np.ones(3))  # too few frames
+
+
+def test_trust_drives_a_jumping_component_gently():
+    rng = np.random.default_rng(2)
+    A = rng.normal(0.0, 0.5, (3, 7))
+    q = rng.uniform(-0.3, 0.3, 7)
+    ctrl = UVSController(7, UVSConfig(trust_ref=0.1))
+    gains = []
+    for k in range(200):
+        e = A @ q
+        if k > 3 and (k // 3) % 2:
+            e[2] += 0.4  # the third component's selection jumps every three frames
+        qdot = ctrl.step(e, q, 0.1 * k)
+        if ctrl.phase == "SERVO":
+            gains.append(ctrl.gains.copy())
+        q = q + 0.1 * qdot
+    g = np.median(np.stack(gains[10:]), axis=0)
+    assert g[0] > 0.9 and g[1] > 0.9 and g[2] < 0.3, g
