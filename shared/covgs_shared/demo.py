@@ -101,13 +101,18 @@ class Stages:
         return rc
 
 
-def _dataset_ready(path: Path, episodes: int) -> bool:
+def _dataset_ready(path: Path, episodes: int, **recorded: Any) -> bool:
+    """A dataset of ``episodes`` episodes is at ``path``, recorded with the settings
+    ``recorded`` (keys of the recorder's info, e.g. ``vary_demonstrator=True``)."""
     info = path / "meta" / "info.json"
     if not info.exists():
         return False
     try:
-        return int(json.loads(info.read_text()).get("total_episodes", -1)) == episodes
-    except (ValueError, OSError):
+        meta = json.loads(info.read_text())
+        made = meta.get("covgs", {}).get("info", {})
+        return (int(meta.get("total_episodes", -1)) == episodes
+                and all(made.get(k, False) == v for k, v in recorded.items()))
+    except (ValueError, OSError, AttributeError):
         return False
 
 
@@ -115,11 +120,12 @@ def record_all(st: Stages, preset: Preset, data: Path, seed: int) -> tuple[list[
     human, robot = [], []
     for i, h in enumerate(HAMMERS_TRAIN):
         d = data / f"human-{h}"
-        if not _dataset_ready(d, preset.demos_per_hammer):
+        # (recorded with one demonstrator before session 12: recorded again)
+        if not _dataset_ready(d, preset.demos_per_hammer, vary_demonstrator=True):
             _clear(d)
             st.run(f"record-human-{h}", covgs(
                 "demos", "record", "--hammer", h, "--episodes", str(preset.demos_per_hammer),
-                "--out", str(d), "--seed", str(seed + 100 * i),
+                "--out", str(d), "--seed", str(seed + 100 * i), "--vary-demonstrator",
                 "--min-frames", str(preset.demo_frames[0]), "--max-frames", str(preset.demo_frames[1]),
                 "--width", str(DEMO_SIZE[0]), "--height", str(DEMO_SIZE[1])))
         human.append(d)

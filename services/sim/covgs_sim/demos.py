@@ -31,8 +31,11 @@ def record(out: str | Path, hammer: str, episodes: int, robot: bool = False,
            random_motion: bool = False, cameras: str | None = None, seed: int = 0,
            fps: int = DEFAULT_FPS, frames: tuple[int, int] = (60, 180),
            render_size: tuple[int, int] | None = None, workers: int | None = None,
-           nail: str | None = None, log: bool = True, vary_demonstrator: bool = False) -> Path:
-    """Record ``episodes`` episodes into a new dataset at ``out``; returns its path."""
+           nail: str | None = None, log: bool = True, vary_demonstrator: bool = True) -> Path:
+    """Record ``episodes`` episodes into a new dataset at ``out``; returns its path.
+
+    ``vary_demonstrator``: each human episode's demonstrator has a look of its own
+    (:func:`covgs_sim.scene.demonstrator_look`); the sim's README says what it changed."""
     if random_motion and not robot:
         raise ValueError("--random-motion needs --robot")
     if frames[0] < 20 or frames[1] < frames[0]:
@@ -147,9 +150,10 @@ def main(argv: list[str] | None = None, prog: str = "covgs demos") -> int:
     r.add_argument("--height", type=int, default=None)
     r.add_argument("--workers", type=int, default=None,
                    help="render processes (default: one per camera, at most the CPU count)")
-    r.add_argument("--vary-demonstrator", action="store_true",
+    r.add_argument("--vary-demonstrator", action=argparse.BooleanOptionalAction, default=True,
                    help="human demonstrations: each episode's demonstrator has a skin tone or "
-                   "gloves and a sleeve of its own (default: one bare hand and sleeve)")
+                   "gloves and a sleeve of its own (--no-vary-demonstrator: one bare hand and "
+                   "sleeve throughout)")
     i = sub.add_parser("info", help="summarise a dataset")
     i.add_argument("path")
     args = ap.parse_args(argv)

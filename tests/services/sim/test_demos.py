@@ -69,8 +69,8 @@ def test_record_human_and_robot_demos(tmp_path: Path) -> None:
 def test_vary_demonstrator_records_each_episodes_look(tmp_path: Path) -> None:
     args = ["record", "--hammer", "A", "--episodes", "2", "--width", "80", "--height", "60",
             "--min-frames", "30", "--max-frames", "30", "--workers", "0", "--seed", "4"]
-    assert main([*args, "--out", str(tmp_path / "plain")]) == 0
-    assert main([*args, "--out", str(tmp_path / "varied"), "--vary-demonstrator"]) == 0
+    assert main([*args, "--out", str(tmp_path / "plain"), "--no-vary-demonstrator"]) == 0
+    assert main([*args, "--out", str(tmp_path / "varied")]) == 0  # the default
     plain, varied = Dataset(tmp_path / "plain"), Dataset(tmp_path / "varied")
     assert "look" not in plain.episodes[0].meta
     looks = [ep.meta["look"] for ep in varied.episodes]
