@@ -437,7 +437,6 @@ class UVSController:
         self._least = math.inf  # the least gated |E| of the episode (servoing), and where
         self._q_least: np.ndarray | None = None
         self.gains = np.ones(0)  # the last servo step's trust_gains (m,)
-        self._held = np.zeros(0, dtype=bool)  # components the gate held this frame
         self._jumped = np.zeros(0, dtype=bool)  # measured now after being held: no secant
         self._norm_w = math.inf  # |g * E| of the last servo step, ungated (backtrack test)
 
@@ -618,11 +617,11 @@ class UVSController:
             return e
         if self._out.shape != out.shape:
             self._out = np.zeros(e.shape[0], dtype=np.int64)
+        was_held = (self._out > 0) & (self._out < cfg.gate_frames)
         self._out = np.where(out, self._out + 1, 0)
         held = out & (self._out < cfg.gate_frames)
         # measured now, a stand-in before: the difference holds whatever jump was held back
-        self._jumped = ~held & (self._held if self._held.shape == held.shape else False)
-        self._held = held
+        self._jumped = was_held & ~held
         self.stats["gated"] += int(held.any())
         return np.where(held, pred, e)
 
