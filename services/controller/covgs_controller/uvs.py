@@ -160,8 +160,10 @@ def trust_gains(innovations: np.ndarray, ref: float) -> np.ndarray:
     frames. Shapes: innovations (k, m) -> (m,).
     """
     r = np.asarray(innovations, dtype=np.float64)
-    if ref <= 0 or r.ndim != 2 or r.shape[0] < 5:
-        return np.ones(r.shape[-1] if r.ndim == 2 else 0)
+    if r.ndim != 2:
+        raise ValueError(f"innovations must be (k, m), got shape {r.shape}")
+    if ref <= 0 or r.shape[0] < 5:
+        return np.ones(r.shape[1])
     s = np.sqrt(np.mean(r * r, axis=0))
     return 1.0 / (1.0 + (s / ref) ** 2)
 
@@ -656,10 +658,8 @@ class UVSController:
                     self._rollbacks = 0
         self._prev = (e, q)
 
-        if cfg.trust_ref > 0 and len(self._innovations) >= 5:
-            self.gains = trust_gains(np.stack(self._innovations), cfg.trust_ref)
-        else:
-            self.gains = np.ones(e.shape[0])
+        self.gains = (trust_gains(np.stack(self._innovations), cfg.trust_ref)
+                      if self._innovations else np.ones(e.shape[0]))
         ew = self.gains * e  # what the law drives and the progress tests judge
         norm = float(np.linalg.norm(ew))
         self._norm_w = float(np.linalg.norm(self.gains * raw))  # ungated, for the backtrack
