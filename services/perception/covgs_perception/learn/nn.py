@@ -17,6 +17,7 @@ top-L lines per role) before the graph encoder runs on the few remaining instanc
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -489,6 +490,16 @@ class _MeanLineHead(nn.Module):
                             for head, h in zip(self.heads, hs, strict=True)]).mean(0)
 
 
+def _drop_aliased_keys(module: nn.Module, state_dict: dict[str, Any], prefix: str,
+                       *_: Any) -> None:
+    """Model files written before the fix above hold the aliases' parameters under
+    ``encoder.`` and ``line_head.`` of the ensemble too; they are the members' own, so drop
+    them: they were copies of the members' own, which load as ever."""
+    for key in [k for k in state_dict
+                if k.startswith((prefix + "encoder.", prefix + "line_head."))]:
+        del state_dict[key]
+
+
 class EnsembleFunction(TaskFunction):
     """T_k as the mean of M independently trained task functions of the same kind.
 
@@ -514,9 +525,12 @@ class EnsembleFunction(TaskFunction):
         self.members = nn.ModuleList(members)
         self.hidden = members[0].encoder.role.embedding_dim
         heads = [m.line_head for m in members]
-        self.line_head = (None if heads[0] is None
-                          else _MeanLineHead([h for h in heads if h is not None], self.hidden))
-        self.encoder = members[0].encoder  # for z_dim
+        # The mean head and the encoder alias modules the members own. Set as modules they
+        # would be registered a second time: every state dict held them twice over.
+        object.__setattr__(self, "line_head", None if heads[0] is None
+                           else _MeanLineHead([h for h in heads if h is not None], self.hidden))
+        object.__setattr__(self, "encoder", members[0].encoder)  # for z_dim
+        self.register_load_state_dict_pre_hook(_drop_aliased_keys)
 
     def member_functions(self) -> list[TaskFunction]:
         return [m for m in self.members if isinstance(m, TaskFunction)]

@@ -206,6 +206,25 @@ def test_an_ensemble_averages_its_members_and_survives_a_round_trip(tmp_path: Pa
     back = load_model(path)
     for x, y in zip(back.select({"cam0": img}), both.select({"cam0": img}), strict=True):
         np.testing.assert_allclose(x.pixels, y.pixels)
+    # each parameter is stored once, under its member
+    state = both.functions.state_dict()
+    assert len(state) == len(a.functions.state_dict()) + len(b.functions.state_dict())
+    assert all(".members." in k for k in state)
+    # a file of the earlier layout, which stored member 0's encoder and the line heads again
+    # beside the members, still loads
+    old = dict(state)
+    for i, fn in enumerate(both._fns):
+        for k, v in fn.encoder.state_dict().items():
+            old[f"{i}.encoder.{k}"] = v
+        if fn.line_head is not None:
+            for k, v in fn.line_head.state_dict().items():
+                old[f"{i}.line_head.{k}"] = v
+    assert len(old) > len(state)
+    fresh = build_functions(both.task, both.cfg, members=2)
+    fresh.load_state_dict(old)  # strict: nothing missing, nothing left over
+    for x, y in zip(TaskModel(both.task, both.cfg, fresh).select({"cam0": img}),
+                    both.select({"cam0": img}), strict=True):
+        np.testing.assert_allclose(x.pixels, y.pixels)
     with pytest.raises(ValueError, match="architecture"):
         ensemble([a, _model(True, stick=0.0)])
 
