@@ -11,19 +11,38 @@ Pure: no zenoh.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 from covgs_shared.messages import Truth
+from covgs_shared.task import ConstraintSpec, TaskError, TaskSpec, load_task
 
 
 @dataclass(frozen=True)
 class HammeringKeys:
-    face: str = "hammer.face_center"
-    target: str = "nail.top"
-    tool_axis: str = "hammer.head_axis"
-    target_axis: str = "nail.axis"
+    """The Truth names the judge reads: the point-to-point constraint's tool point (the face)
+    and target point, the parallel constraint's tool line and target line."""
+
+    face: str
+    target: str
+    tool_axis: str
+    target_axis: str
+
+    @classmethod
+    def from_task(cls, task: TaskSpec) -> HammeringKeys:
+        """The names from the task file, so that they live there only. Raises TaskError for a
+        task without exactly one point-to-point and one parallel constraint."""
+        def one(form: str) -> ConstraintSpec:
+            found = [c for c in task.constraints if c.form == form]
+            if len(found) != 1:
+                raise TaskError(f"the hammering judge needs one {form} constraint; task "
+                                f"{task.name!r} has {len(found)}")
+            return found[0]
+
+        pp, ll = one("point_to_point"), one("parallel")
+        return cls(face=pp.tool, target=pp.target, tool_axis=ll.tool, target_axis=ll.target)
 
 
 @dataclass(frozen=True)
@@ -45,10 +64,16 @@ def _axis(truth: Truth, name: str) -> np.ndarray:
     return d / max(float(np.linalg.norm(d)), 1e-12)
 
 
+@functools.cache
+def _hammering() -> HammeringKeys:
+    return HammeringKeys.from_task(load_task("hammering"))
+
+
 def trial_errors(truth: Truth, keys: HammeringKeys | None = None,
                  radius_m: float | None = None) -> TrialErrors:
-    """3-D errors of one Truth frame; ``radius_m`` defaults to ``truth.radii[face]``."""
-    k = keys or HammeringKeys()
+    """3-D errors of one Truth frame; ``keys`` default to the hammering task file's names,
+    ``radius_m`` to ``truth.radii[face]``."""
+    k = keys or _hammering()
     face = np.asarray(truth.points_world[k.face], dtype=np.float64)
     top = np.asarray(truth.points_world[k.target], dtype=np.float64)
     r = radius_m if radius_m is not None else float(truth.radii.get(k.face, math.nan))

@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import threading
 
 import numpy as np
 import pytest
-from covgs_controller.metrics import trial_errors
+from covgs_controller.metrics import HammeringKeys, trial_errors
 from covgs_controller.oracle import oracle_error
 from covgs_controller.scaling import ErrorScaling, parse_scales
 from covgs_shared.bus import open_session
 from covgs_shared.geometry import project
 from covgs_shared.messages import ConstraintBlock, GeometricError, Truth
-from covgs_shared.task import load_task
+from covgs_shared.task import TaskError, TaskSpec, load_task, parse_constraint
 from covgs_shared.wire import decode_as
 
 from tests.conftest import wait_until
@@ -126,6 +127,29 @@ def test_trial_errors_distance_and_unoriented_angle():
     assert far.radius_m == 0.016 and not far.success()
     upside_down = trial_errors(make_truth([0.6, 0.0, 0.095], [0.0, 0.0, 1.0]))
     assert upside_down.success() and upside_down.strike_angle_deg == pytest.approx(180.0)
+
+
+def test_the_judge_reads_its_names_from_the_task_file():
+    keys = HammeringKeys.from_task(load_task("hammering"))
+    assert keys == HammeringKeys("hammer.face_center", "nail.top", "hammer.head_axis", "nail.axis")
+    renamed = TaskSpec("t", (parse_constraint("parallel(tool.axis, peg.axis)"),
+                             parse_constraint("point_to_point(tool.tip, peg.top)")))
+    assert HammeringKeys.from_task(renamed) == HammeringKeys("tool.tip", "peg.top", "tool.axis",
+                                                             "peg.axis")
+    truth = make_truth([0.6, 0.0, 0.105], [0.0, 0.0, -1.0])
+    rename = {"hammer.face_center": "tool.tip", "hammer.head_axis": "tool.axis", "nail": "peg"}
+
+    def renamed_point(name: str) -> str:
+        for old, new in rename.items():
+            name = name.replace(old, new)
+        return name
+
+    moved = dataclasses.replace(
+        truth, points_world={renamed_point(n): p for n, p in truth.points_world.items()},
+        radii={"tool.tip": truth.radii["hammer.face_center"]})
+    assert trial_errors(moved, HammeringKeys.from_task(renamed)).distance_m == pytest.approx(0.01)
+    with pytest.raises(TaskError, match="point_to_point"):
+        HammeringKeys.from_task(TaskSpec("t", renamed.constraints[:1]))
 
 
 def test_oracle_service_answers_truth_with_errors_and_holds_its_token(router, procs, watch, tmp_path):
