@@ -526,7 +526,8 @@ class EnsembleFunction(TaskFunction):
         self.hidden = members[0].encoder.role.embedding_dim
         heads = [m.line_head for m in members]
         # The mean head and the encoder alias modules the members own. Set as modules they
-        # would be registered a second time: every state dict held them twice over.
+        # would be registered a second time: a state dict listed their tensors under a second
+        # name (42 of the default model's 214 entries; stored once, as they share storage).
         object.__setattr__(self, "line_head", None if heads[0] is None
                            else _MeanLineHead([h for h in heads if h is not None], self.hidden))
         object.__setattr__(self, "encoder", members[0].encoder)  # for z_dim
