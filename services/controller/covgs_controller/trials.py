@@ -30,7 +30,7 @@ Output (``--json OUT``)::
       "final_angle_deg": {...}, "selection_right": {kind: share}, "details": [{"trial", "seed",
       "success", "phase", "steps", "sim_time", "wall_time", "distance_m", "radius_m",
       "angle_deg", "strike_angle_deg", "first_success_step", "detail", "kicks", "error_norms",
-      "phases", "selection_right", "selection_series"}, ...]}, ...]}
+      "phases", "selection_right", "selection_series", "truth_series"}, ...]}, ...]}
 
 ``error_norms[k]`` / ``phases[k]``: the controller's ``ControllerState.error_norm`` (the
 normalised error's norm; a baseline reports its own measure) and phase for the frame ``k``
@@ -42,6 +42,7 @@ right in every camera, judged against the truth of the same frame
 holds the mean over its trials. ``selection_series[kind]``: per step as ``error_norms``,
 ``right`` (1/0), ``error`` (that constraint's error norm over the cameras, in its own units:
 pixels, sines) and ``score`` (the least top-1 selection score over the cameras).
+``truth_series``: per step as ``error_norms``, the judge's ``distance_mm`` and ``angle_deg``.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ from covgs_shared.procs import free_port, signal_group
 from covgs_shared.task import ConstraintSpec, load_task
 from covgs_shared.wire import WireError, decode_as
 
-from covgs_controller.metrics import trial_errors
+from covgs_controller.metrics import TrialErrors, trial_errors
 
 FINAL_PHASES = ("CONVERGED", "FAULT")
 KICK_SOURCE = "trials"  # JointCommand.source of the runner's own zero commands
@@ -223,7 +224,8 @@ class Watcher:
     def __init__(self, session: zenoh.Session, args: SessionArgs, error_key: str | None) -> None:
         keys = args.keys()
         self.cond = threading.Condition()
-        self.truths: dict[int, Truth] = {}
+        self.truths: dict[int, Truth] = {}  # the newest 128-256 frames
+        self.judged: dict[int, TrialErrors] = {}  # frame -> the judge's errors, every frame
         self.latest_truth: Truth | None = None
         self.states: list[ControllerState] = []
         self.last_error_seq = -1
@@ -261,6 +263,7 @@ class Watcher:
 
     def _on_truth(self, t: Truth) -> None:
         self.truths[t.frame_id] = t
+        self.judged[t.frame_id] = trial_errors(t)
         e = self._unjudged.pop(t.frame_id, None)
         if e is not None:
             self._judge(e, t)
@@ -354,6 +357,21 @@ def last_in_time(truths: dict[int, Truth], t0: Truth, max_sim_time: float) -> Tr
     return max(inside, key=lambda t: t.frame_id) if inside else None
 
 
+def truth_series(judged: dict[int, TrialErrors], f0: int, last: int
+                 ) -> dict[str, list[float | None]]:
+    """The judge's errors per frame ``f0..last``: ``distance_mm`` (face centre to nail top) and
+    ``angle_deg`` (head axis to nail axis), None where no Truth of the frame arrived. They show
+    where a trial was when its error did what it did (an arm that reached the nail and left)."""
+    n = max(0, last - f0 + 1)
+    out: dict[str, list[float | None]] = {"distance_mm": [None] * n, "angle_deg": [None] * n}
+    for i in range(n):
+        err = judged.get(f0 + i)
+        if err is not None:
+            out["distance_mm"][i] = 1e3 * err.distance_m
+            out["angle_deg"][i] = err.angle_deg
+    return out
+
+
 def selection_series(right: dict[int, dict[str, bool]], sizes: dict[int, dict[str, tuple[float, float]]],
                      f0: int, last: int) -> dict[str, dict[str, list[float | None]]]:
     """Per constraint kind, ``{"right", "error", "score"}`` per frame ``f0..last`` (None where
@@ -399,6 +417,8 @@ class TrialResult:
     # per constraint kind, per step as error_norms: {"right": 1/0, "error": the error's norm in
     # its own units (pixels, sines), "score": the top-1 selection score} (None: not judged)
     selection_series: dict[str, dict[str, list[float | None]]] = field(default_factory=dict)
+    # per step as error_norms: the judge's distance_mm and angle_deg (truth_series)
+    truth_series: dict[str, list[float | None]] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -567,6 +587,7 @@ class TrialRunner:
                 selection_right = {kind: float(np.mean([r[kind] for r in judged if kind in r]))
                                    for kind in kinds}
                 series = selection_series(self.watch.right, self.watch.sizes, f0, end.frame_id)
+                judged_series = truth_series(self.watch.judged, f0, end.frame_id)
         finally:
             self.services.stop("controller")
         err = trial_errors(end)
@@ -578,6 +599,7 @@ class TrialRunner:
             angle_deg=err.angle_deg, strike_angle_deg=err.strike_angle_deg,
             first_success_step=first_ok, detail=detail, kicks=self._kicks, error_norms=norms, phases=phases,
             selection_right=selection_right, selection_series=series,
+            truth_series=judged_series,
         )
 
 

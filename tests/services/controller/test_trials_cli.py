@@ -53,6 +53,11 @@ def test_trials_with_the_oracle_report_success_per_hammer(tmp_path):
     assert pp["error"][judged[0]] > 20.0 > 2.0 > pp["error"][judged[-1]]  # pixels, both cameras
     assert all(pp["score"][i] == 1.0 for i in judged)  # the oracle is sure
     assert "selection right: LL 100% PP 100%" in run.stdout
+    # the judge's errors per step: from the grasp's distance down to the final one
+    dist = d["truth_series"]["distance_mm"]
+    assert len(dist) == d["steps"] + 1 and sum(v is None for v in dist) <= 2
+    assert dist[-1] == pytest.approx(1e3 * d["distance_m"]) and dist[0] > 3 * dist[-1]
+    assert d["truth_series"]["angle_deg"][-1] == pytest.approx(d["angle_deg"])
 
 
 def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
@@ -91,6 +96,22 @@ def test_selection_series_lines_the_judged_frames_up_by_step():
                                    "score": [0.9, None, 0.4, None]}
     assert s["line_to_line"] == {"right": [None, None, 1.0, None], "error": [None, None, 0.1, None],
                                  "score": [None, None, None, None]}  # NaN is not JSON
+
+
+def test_truth_series_lines_the_judges_errors_up_by_step():
+    from covgs_controller.trials import Watcher, truth_series
+
+    from tests.services.controller.test_oracle_metrics import make_truth
+
+    w = Watcher.__new__(Watcher)  # the truth bookkeeping only: no session
+    w.truths, w.judged, w._unjudged, w.latest_truth = {}, {}, {}, None
+    for i in range(300):  # more frames than the watcher keeps truths of
+        w._on_truth(make_truth([0.6, 0.0, 0.095 + 1e-4 * i], [0.0, 0.0, -1.0], frame_id=i))
+    assert len(w.truths) < 300 and len(w.judged) == 300
+    del w.judged[2]
+    s = truth_series(w.judged, f0=0, last=3)
+    assert s["distance_mm"] == pytest.approx([0.0, 0.1, None, 0.3])
+    assert s["angle_deg"][2] is None and s["angle_deg"][3] == pytest.approx(0.0, abs=1e-6)
 
 
 def test_step_series_takes_the_first_state_of_each_frame():
