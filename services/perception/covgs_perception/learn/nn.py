@@ -492,9 +492,9 @@ class _MeanLineHead(nn.Module):
 
 def _drop_aliased_keys(module: nn.Module, state_dict: dict[str, Any], prefix: str,
                        *_: Any) -> None:
-    """Model files written before the fix above hold the aliases' parameters under
-    ``encoder.`` and ``line_head.`` of the ensemble too; they are the members' own, so drop
-    them: they were copies of the members' own, which load as ever."""
+    """Model files written before session 13 list the aliases' tensors (below) under the
+    ensemble's ``encoder.`` and ``line_head.`` as well. They are the members' own tensors under
+    a second name, which load with the members, so those keys are dropped."""
     for key in [k for k in state_dict
                 if k.startswith((prefix + "encoder.", prefix + "line_head."))]:
         del state_dict[key]
