@@ -67,6 +67,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--backtrack", type=float, default=d.backtrack,
                    help="a re-probe where |E| is over this times the episode's least first moves "
                         "back to where that was (0: off)")
+    p.add_argument("--settle-share", type=float, default=d.settle_share,
+                   help="a backtrack that finds |E| still high back where it was least stays "
+                        "there (CONVERGED) once the least was under this times the first |E| "
+                        "(0: off)")
     p.add_argument("--period", type=float, default=d.period, help="control period assumed until measured (s)")
     p.add_argument("--scale", type=parse_scales, default={},
                    help="per-form error divisors, e.g. point_to_point=560,parallel=1 "
@@ -97,7 +101,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
                         null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
                         gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,
                         backtrack=ns.backtrack, trust_ref=ns.trust_ref,
-                        secant_skips_jumps=ns.secant_skips_jumps)
+                        secant_skips_jumps=ns.secant_skips_jumps, settle_share=ns.settle_share)
     except ValueError as exc:  # the field's flag is its name with dashes
         name = str(exc).split()[0]
         print(f"{prog}: --{name.replace('_', '-')}{str(exc)[len(name):]}", file=sys.stderr)

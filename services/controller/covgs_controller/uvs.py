@@ -38,7 +38,9 @@ controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motion
    window's first and last quarters) trigger a new exploration. When ``||E||`` is then over
    ``backtrack`` times the least ``||E||`` servoing reached in the episode, the arm first goes
    back to the joints where that was and explores there: the steps that made it worse (a wrong
-   selection that lasted, which led the arm astray) are undone, as in a line search.
+   selection that lasted, which led the arm astray) are undone, as in a line search. Optionally
+   (``settle_share``) it stays there instead, CONVERGED, when |E| is still over ``backtrack``
+   times that least with the arm back where it was: the selection changed, not the arm.
 3. Control law, a velocity command over the free joints f::
 
        q_dot_f = -lambda * J_f^#(E) + (I - J_f^+ J_f) * k_null * z(q)
@@ -321,6 +323,13 @@ class UVSConfig:
     # arm back to where that was (the step that made it worse is undone, as a line search
     # would), so the new Jacobian is measured where the error and the selection were good; 0: off
     backtrack: float = 2.0
+    # a backtrack that finds |E| still over backtrack times the least once back at the joints
+    # where it was least has seen the error change with the arm where it was: the selection
+    # changed, not the task. With settle_share > 0 the arm then stays there (CONVERGED, held
+    # until the next episode) instead of exploring the new selection, provided the least was
+    # under settle_share times the episode's first |E| (progress under the old selection).
+    # 0: off (README: the learned trials)
+    settle_share: float = 0.0
     # innovation gate: a component further than gate_abs + gate_rel |J dq| (+ the noise) from
     # what J predicts is an outlier (a selection that jumped) and the prediction stands in for
     # it, until it has been out gate_frames frames in a row (then the jump is real); 0: off
@@ -357,7 +366,8 @@ class UVSConfig:
         for name in ("probe_frames", "noise_frames", "gate_window"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k", "backtrack", "trust_ref"):
+        for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k", "backtrack", "trust_ref",
+                     "settle_share"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -389,6 +399,10 @@ class PeriodEstimator:
 
 class ExplorationFailed(RuntimeError):
     pass
+
+
+class Settled(Exception):
+    """An exploration that ends where it began: back at the least |E| (``settle_share``)."""
 
 
 class UVSController:
@@ -441,6 +455,8 @@ class UVSController:
         self.gains = np.ones(0)  # the last servo step's trust_gains (m,)
         self._jumped = np.zeros(0, dtype=bool)  # measured now after being held: no secant
         self._norm_w = math.inf  # |g * E| of the last servo step, ungated (backtrack test)
+        self._first_norm = math.nan  # |E| of the episode's first observation (settle_share)
+        self._settled = False  # settled (settle_share): CONVERGED, commands zero until reset
 
     @property
     def condition(self) -> float:
@@ -467,7 +483,9 @@ class UVSController:
             self._period.update(float(t))
         self.stats["steps"] += 1
         self.error_norm = float(np.linalg.norm(e))
-        if self.phase == PHASE_FAULT:
+        if math.isnan(self._first_norm):
+            self._first_norm = self.error_norm
+        if self.phase == PHASE_FAULT or self._settled:
             return np.zeros(self.n)
         if self.m is not None and e.shape[0] != self.m:
             self._prev = None
@@ -509,6 +527,12 @@ class UVSController:
             J, last = stop.value
         except ExplorationFailed as exc:
             return self._fault(str(exc))
+        except Settled as settled:
+            self.phase = PHASE_CONVERGED
+            self.detail = str(settled)
+            self._settled = True
+            self._explorer = None
+            return np.zeros(self.n)
         self.J = J
         self._J_good = J.copy()
         self.rank = task_rank(J, self.cfg.rcond)
@@ -536,6 +560,12 @@ class UVSController:
             e, q = yield np.zeros(self.n)
             samples.append(e)
         obs = (e, q)
+        if start is not None and cfg.settle_share > 0:
+            back = float(np.linalg.norm(np.median(np.stack(samples), axis=0)))
+            if back > cfg.backtrack * self._least \
+                    and self._least < cfg.settle_share * self._first_norm:
+                raise Settled(f"settled where |E| was least ({self._least:.3g}); there it is "
+                              f"{back:.3g} now: the selection changed, not the arm")
         self.noise = max(robust_sigma(np.stack(samples)), cfg.noise_floor)
         threshold = cfg.noise_factor * math.sqrt(2.0) * self.noise
         J = np.zeros((e.shape[0], self.n))

@@ -459,6 +459,47 @@ def test_a_reprobe_where_the_error_grew_starts_back_where_it_was_least():
     assert np.max(np.abs(q_probed_off - q_least_off)) > 0.1  # probed from where it went astray
 
 
+def _switched_run(cfg: UVSConfig, frames: int = 400) -> tuple[UVSController, np.ndarray | None,
+                                                            np.ndarray]:
+    """Servo until |E| < 0.1, then a selection gone wrong for good: features of the background,
+    whose error the arm does not move (0.3 in each component, jittering), so it stalls.
+    Returns (controller, where |E| was least when the selection changed, the joints at the
+    end)."""
+    A = np.diag([1.0, 0.5])
+    goal = np.array([0.3, -0.2])
+    ctrl = UVSController(2, cfg)
+    q = np.zeros(2)
+    q_least = None
+    for k in range(frames):
+        true = A @ (q - goal)
+        if q_least is None and ctrl.phase == "SERVO" and float(np.linalg.norm(true)) < 0.1:
+            q_least = ctrl.least[1]
+        e = true if q_least is None else np.full(2, 0.3) + 0.02 * (k % 7)
+        q = q + 0.1 * ctrl.step(e, q, 0.1 * k)
+    return ctrl, q_least, q
+
+
+def test_a_backtrack_that_finds_the_error_changed_where_it_was_least_settles_there():
+    reach = UVSConfig().probe_reach * UVSConfig().probe_delta
+    ctrl, q_least, q_end = _switched_run(UVSConfig(settle_share=0.5))
+    assert q_least is not None
+    assert ctrl.phase == "CONVERGED" and "selection changed" in ctrl.detail
+    assert ctrl.stats["backtracks"] == 1 and ctrl.stats["explorations"] == 2
+    # it went back to where the error was least, stays there and commands nothing more
+    assert np.max(np.abs(q_end - ctrl.least[1])) <= reach
+    assert float(np.linalg.norm(np.diag([1.0, 0.5]) @ (q_end - [0.3, -0.2]))) < 0.1
+    assert not np.any(ctrl.step(np.ones(2), q_end, 100.0)) and ctrl.phase == "CONVERGED"
+    ctrl.reset()  # a new episode explores again
+    ctrl.step(np.ones(2), q_end, 0.0)
+    assert ctrl.phase == "EXPLORE"
+    # off (the default), it explores the new selection there (which no joint moves: FAULT)
+    off, _, _ = _switched_run(UVSConfig())
+    assert off.phase == "FAULT" and off.stats["backtracks"] == 1
+    # and so it does where too little progress was made under the old selection
+    far, _, _ = _switched_run(UVSConfig(settle_share=0.01))
+    assert far.phase == "FAULT" and far.stats["backtracks"] == 1
+
+
 def test_a_jittery_error_that_falls_is_not_taken_for_a_stall():
     """A learned error jitters by about half its size from frame to frame. One frame at each
     end of the stall window would often call a falling error stalled; the window's quarter
