@@ -537,7 +537,6 @@ class TrialRunner:
             f0 = t0.frame_id
             self._reset_at = time.monotonic()
             first_ok: int | None = None
-            checked = f0 - 1
             final: ControllerState | None = None
             wall_limit = wall0 + ns.max_wall
 
@@ -561,22 +560,16 @@ class TrialRunner:
                 self.services.check("controller")
                 if self.method.needs_errors:
                     self.services.check(ns.errors)
-                # the success criterion per frame, for the first frame it held
-                with self.watch.cond:
-                    frames = sorted(k for k in self.watch.truths if k > checked)
-                    for k in frames:
-                        if first_ok is None and trial_errors(self.watch.truths[k]).success(ns.max_angle):
-                            first_ok = k - f0
-                        checked = k
             with self.watch.cond:
                 if final is not None and final.error_seq in self.watch.truths:
                     end = self.watch.truths[final.error_seq]
                 else:  # the time limit (or the wall clock): the last frame within the limit
                     end = last_in_time(self.watch.truths, t0, ns.max_sim_time) \
                         or self.watch.latest_truth or t0
-                for k in sorted(k for k in self.watch.truths if k > checked):
-                    if first_ok is None and trial_errors(self.watch.truths[k]).success(ns.max_angle):
-                        first_ok = k - f0
+                # the first frame of the trial that met the success criterion (the watcher
+                # judged every frame as it came)
+                first_ok = next((k - f0 for k in sorted(self.watch.judged) if k >= f0
+                                 and self.watch.judged[k].success(ns.max_angle)), None)
                 phase = final.phase if final is not None else (
                     self.watch.states[-1].phase if self.watch.states else "?")
                 detail = final.detail if final is not None else (
