@@ -23,7 +23,7 @@ from covgs_shared.task import ConstraintSpec
 MARGIN_PX = 4.0
 ANGLE_DEG = 10.0
 
-__all__ = ["ANGLE_DEG", "MARGIN_PX", "correct", "line_ok", "point_ok", "truth_px"]
+__all__ = ["ANGLE_DEG", "MARGIN_PX", "correct", "correct_parts", "line_ok", "point_ok", "truth_px"]
 
 
 def truth_px(truth: Truth, cam: str, name: str) -> np.ndarray:
@@ -47,17 +47,27 @@ def line_ok(ya: np.ndarray, yb: np.ndarray, truth: Truth, cam: str, K: np.ndarra
     return bool((d <= r).all() and ang <= ANGLE_DEG)
 
 
+def correct_parts(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str,
+                  K: np.ndarray) -> tuple[bool, bool]:
+    """Whether the tool's part and the target's part of one instance's pixels (k, 2), in node
+    order, are each right (the tests of the module doc). A trial's record keeps them apart
+    because a selection that goes wrong at the nail can lose either side: the tool that moves,
+    or the target that the tool then covers."""
+    px = np.asarray(pixels, np.float64)
+    if not np.isfinite(px).all():
+        return False, False
+    if spec.kind == "point_to_point":
+        return (point_ok(px[0], truth, cam, K, spec.tool),
+                point_ok(px[1], truth, cam, K, spec.target))
+    if spec.kind == "point_to_line":
+        return (point_ok(px[0], truth, cam, K, spec.tool),
+                line_ok(px[1], px[2], truth, cam, K, spec.target))
+    return (line_ok(px[0], px[1], truth, cam, K, spec.tool),
+            line_ok(px[2], px[3], truth, cam, K, spec.target))
+
+
 def correct(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str, K: np.ndarray
             ) -> bool:
     """The correctness test of the module doc, for one instance's pixels (k, 2) in node order."""
-    px = np.asarray(pixels, np.float64)
-    if not np.isfinite(px).all():
-        return False
-    if spec.kind == "point_to_point":
-        return (point_ok(px[0], truth, cam, K, spec.tool)
-                and point_ok(px[1], truth, cam, K, spec.target))
-    if spec.kind == "point_to_line":
-        return (point_ok(px[0], truth, cam, K, spec.tool)
-                and line_ok(px[1], px[2], truth, cam, K, spec.target))
-    return (line_ok(px[0], px[1], truth, cam, K, spec.tool)
-            and line_ok(px[2], px[3], truth, cam, K, spec.target))
+    tool_ok, target_ok = correct_parts(spec, pixels, truth, cam, K)
+    return tool_ok and target_ok

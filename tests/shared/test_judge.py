@@ -36,3 +36,16 @@ def test_correctness_test_of_the_issue() -> None:
     outside[0] = [108, 95]
     assert not judge.correct(ll, outside, t, "c", K)
     assert not judge.correct(ll, np.full((4, 2), np.nan), t, "c", K)
+
+
+def test_the_parts_are_judged_each_on_its_own() -> None:
+    pp, ll = load_task("hammering").constraints
+    t = _truth()
+    assert judge.correct_parts(pp, np.array([[109, 100], [100, 112]]), t, "c", K) == (True, True)
+    assert judge.correct_parts(pp, np.array([[111, 100], [100, 112]]), t, "c", K) == (False, True)
+    assert judge.correct_parts(pp, np.array([[109, 100], [100, 130]]), t, "c", K) == (True, False)
+    good = np.array([[102, 95], [101, 60], [99, 120], [101, 150]])
+    target_off = good.copy()
+    target_off[3] = [130, 150]  # the target line leaves the nail's tube
+    assert judge.correct_parts(ll, target_off, t, "c", K) == (True, False)
+    assert judge.correct_parts(ll, np.full((4, 2), np.nan), t, "c", K) == (False, False)

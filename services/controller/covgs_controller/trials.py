@@ -40,8 +40,9 @@ source, per constraint kind the share of the trial's error frames whose selected
 right in every camera, judged against the truth of the same frame
 (:func:`covgs_shared.judge.correct`, the test of the selection evaluation); a hammer's record
 holds the mean over its trials. ``selection_series[kind]``: per step as ``error_norms``,
-``right`` (1/0), ``error`` (that constraint's error norm over the cameras, in its own units:
-pixels, sines) and ``score`` (the least top-1 selection score over the cameras).
+``right`` (1/0), ``tool_right`` and ``target_right`` (each part's own test, 1/0: which side
+of a constraint went wrong), ``error`` (that constraint's error norm over the cameras, in its
+own units: pixels, sines) and ``score`` (the least top-1 selection score over the cameras).
 ``truth_series``: per step as ``error_norms``, the judge's ``distance_mm`` and ``angle_deg``.
 """
 
@@ -68,7 +69,7 @@ import msgpack
 import numpy as np
 import zenoh
 from covgs_shared.bus import SessionArgs, add_session_args, alive, open_session
-from covgs_shared.judge import correct
+from covgs_shared.judge import correct_parts
 from covgs_shared.messages import KIND_ABBREV, ControllerState, GeometricError, JointCommand, Truth
 from covgs_shared.procs import free_port, signal_group
 from covgs_shared.task import ConstraintSpec, load_task
@@ -238,6 +239,8 @@ class Watcher:
         self.specs: dict[str, ConstraintSpec] = {}  # constraint name -> spec; empty: no judging
         self.Ks: dict[str, np.ndarray] = {}
         self.right: dict[int, dict[str, bool]] = {}
+        # frame -> {constraint kind: (tool's part right, target's part right) in every camera}
+        self.parts: dict[int, dict[str, tuple[bool, bool]]] = {}
         # frame -> {constraint kind: (the error's norm over the cameras, in its own units
         # (pixels, sines), the least top-1 score over the cameras)}
         self.sizes: dict[int, dict[str, tuple[float, float]]] = {}
@@ -294,23 +297,28 @@ class Watcher:
 
     def _judge(self, e: GeometricError, t: Truth) -> None:
         right: dict[str, bool] = {}
+        parts: dict[str, tuple[bool, bool]] = {}
         sq: dict[str, float] = {}
         score: dict[str, float] = {}
         for b in e.blocks:
             spec = self.specs.get(b.name)
             if spec is None or b.camera not in self.Ks or b.camera not in t.points_px:
                 continue
-            ok = correct(spec, b.pixels, t, b.camera, self.Ks[b.camera])
-            right[b.kind] = right.get(b.kind, True) and ok
+            tool_ok, target_ok = correct_parts(spec, b.pixels, t, b.camera, self.Ks[b.camera])
+            was = parts.get(b.kind, (True, True))
+            parts[b.kind] = (was[0] and tool_ok, was[1] and target_ok)
+            right[b.kind] = parts[b.kind][0] and parts[b.kind][1]
             sq[b.kind] = sq.get(b.kind, 0.0) + float(np.sum(np.square(b.error)))
             top = float(b.scores[0]) if b.scores.size else math.nan
             score[b.kind] = min(score.get(b.kind, math.inf), top)
         self.right[e.image_seq] = right
+        self.parts[e.image_seq] = parts
         self.sizes[e.image_seq] = {k: (math.sqrt(v), score[k]) for k, v in sq.items()}
         if len(self.right) > 4096:
             for k in sorted(self.right)[:-2048]:
                 del self.right[k]
                 self.sizes.pop(k, None)
+                self.parts.pop(k, None)
 
     def _on_command(self, c: JointCommand) -> None:
         if c.source != KICK_SOURCE:
@@ -373,16 +381,24 @@ def truth_series(judged: dict[int, TrialErrors], f0: int, last: int
 
 
 def selection_series(right: dict[int, dict[str, bool]], sizes: dict[int, dict[str, tuple[float, float]]],
-                     f0: int, last: int) -> dict[str, dict[str, list[float | None]]]:
-    """Per constraint kind, ``{"right", "error", "score"}`` per frame ``f0..last`` (None where
-    the frame's selection was not judged); see :class:`TrialResult`."""
+                     f0: int, last: int, parts: dict[int, dict[str, tuple[bool, bool]]] | None = None
+                     ) -> dict[str, dict[str, list[float | None]]]:
+    """Per constraint kind, ``{"right", "tool_right", "target_right", "error", "score"}`` per
+    frame ``f0..last`` (None where the frame's selection was not judged); see
+    :class:`TrialResult`. ``parts``: the Watcher's per-part judgement (None: no part series)."""
     n = max(0, last - f0 + 1)
     kinds = sorted({k for f in range(f0, last + 1) for k in right.get(f, {})})
     out: dict[str, dict[str, list[float | None]]] = {
         k: {"right": [None] * n, "error": [None] * n, "score": [None] * n} for k in kinds}
+    if parts is not None:
+        for k in kinds:
+            out[k]["tool_right"], out[k]["target_right"] = [None] * n, [None] * n
     for i in range(n):
         for k, ok in right.get(f0 + i, {}).items():
             out[k]["right"][i] = float(ok)
+            part = None if parts is None else parts.get(f0 + i, {}).get(k)
+            if part is not None:
+                out[k]["tool_right"][i], out[k]["target_right"][i] = float(part[0]), float(part[1])
             size = sizes.get(f0 + i, {}).get(k)
             if size is not None:
                 out[k]["error"][i] = size[0] if math.isfinite(size[0]) else None
@@ -414,7 +430,8 @@ class TrialResult:
     # per constraint kind, the share of the trial's error frames whose selection was right in
     # every camera (covgs_shared.judge); empty without an error source
     selection_right: dict[str, float] = field(default_factory=dict)
-    # per constraint kind, per step as error_norms: {"right": 1/0, "error": the error's norm in
+    # per constraint kind, per step as error_norms: {"right", "tool_right", "target_right": 1/0,
+    # "error": the error's norm in
     # its own units (pixels, sines), "score": the top-1 selection score} (None: not judged)
     selection_series: dict[str, dict[str, list[float | None]]] = field(default_factory=dict)
     # per step as error_norms: the judge's distance_mm and angle_deg (truth_series)
@@ -579,7 +596,8 @@ class TrialRunner:
                 kinds = sorted({kind for r in judged for kind in r})
                 selection_right = {kind: float(np.mean([r[kind] for r in judged if kind in r]))
                                    for kind in kinds}
-                series = selection_series(self.watch.right, self.watch.sizes, f0, end.frame_id)
+                series = selection_series(self.watch.right, self.watch.sizes, f0, end.frame_id,
+                                          self.watch.parts)
                 judged_series = truth_series(self.watch.judged, f0, end.frame_id)
         finally:
             self.services.stop("controller")

@@ -70,6 +70,7 @@ def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
     w = Watcher.__new__(Watcher)  # the judging part only: no session
     w.specs = {c.name: c for c in task.constraints}
     w.Ks, w.right, w.sizes, w._unjudged, w.truths = {"left": K, "right": K}, {}, {}, {}, {}
+    w.parts = {}
     truth = make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0])
     truth.radii.update({"nail.top": 0.003, "hammer.head_axis": 0.015, "nail.axis": 0.003})
     right = oracle_error(task, truth)
@@ -79,6 +80,13 @@ def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
     wrong.blocks[2].pixels = wrong.blocks[2].pixels + 60.0  # the right camera's PP, elsewhere
     w._judge(wrong, truth)
     assert w.right[truth.frame_id] == {"point_to_point": False, "line_to_line": True}
+    # the moved pick is the PP's tool part (pixels[0]) and target part (pixels[1]) both
+    assert w.parts[truth.frame_id] == {"point_to_point": (False, False), "line_to_line": (True, True)}
+    wrong = oracle_error(task, truth)
+    wrong.blocks[2].pixels = wrong.blocks[2].pixels + np.array([[0.0, 0.0], [60.0, 0.0]])
+    w._judge(wrong, truth)  # only the target's feature moved, in one camera
+    assert w.parts[truth.frame_id]["point_to_point"] == (True, False)
+    assert w.right[truth.frame_id]["point_to_point"] is False
     # the PP error's size over both cameras, in pixels: the moved pick's share is its 60 px
     pp_px, _ = w.sizes[truth.frame_id]["point_to_point"]
     assert pp_px == pytest.approx(float(np.linalg.norm(np.concatenate(
@@ -91,7 +99,12 @@ def test_selection_series_lines_the_judged_frames_up_by_step():
     right = {10: {"point_to_point": True}, 12: {"point_to_point": False, "line_to_line": True}}
     sizes = {10: {"point_to_point": (30.0, 0.9)},
              12: {"point_to_point": (5.0, 0.4), "line_to_line": (0.1, float("nan"))}}
-    s = selection_series(right, sizes, f0=10, last=13)
+    parts = {10: {"point_to_point": (True, True)}, 12: {"point_to_point": (True, False)}}
+    s = selection_series(right, sizes, f0=10, last=13, parts=parts)
+    assert s["point_to_point"].pop("tool_right") == [1.0, None, 1.0, None]
+    assert s["point_to_point"].pop("target_right") == [1.0, None, 0.0, None]
+    assert s["line_to_line"].pop("tool_right") == [None] * 4  # judged, but without parts
+    s["line_to_line"].pop("target_right")
     assert s["point_to_point"] == {"right": [1.0, None, 0.0, None], "error": [30.0, None, 5.0, None],
                                    "score": [0.9, None, 0.4, None]}
     assert s["line_to_line"] == {"right": [None, None, 1.0, None], "error": [None, None, 0.1, None],
