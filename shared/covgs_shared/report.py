@@ -51,7 +51,9 @@ def trials_table(trial_files: list[Path]) -> tuple[str, list[dict[str, Any]]]:
                 cells.append("")
             else:
                 rate = 100 * float(rec["success_rate"])
-                cells.append(f"{rate:.0f}% ({rec.get('successes', '?')}/{rec['trials']})")
+                # records before the count existed have no "reached"
+                reached = f", met {rec['reached']}" if "reached" in rec else ""
+                cells.append(f"{rate:.0f}% ({rec.get('successes', '?')}/{rec['trials']}{reached})")
         rows.append(f"| {method} | {cams} | " + " | ".join(cells) + " |")
     for method, per_h in PAPER_TABLE3.items():
         rows.append(f"| *{method}* | 1 | " + " | ".join(per_h[h] for h in HAMMERS) + " |")
@@ -121,7 +123,8 @@ def write_report(out: Path, selection: Path | None, trials: list[Path], timing: 
     lines += ["## Robot trials (the paper's Table III)", "",
               "Success: the striking face's centre within the face's radius of the nail's top and the "
               f"head axis within 10 degrees of the nail's axis, within {limit} s of simulated time; "
-              "random grasp per trial.", "", table, ""]
+              "random grasp per trial. \"met N\": N trials met that test at some frame on the way, "
+              "ending there or not.", "", table, ""]
     during = selection_during_trials(records)
     if during:
         lines += ["Selection during the trials: the share of the error frames whose selection was "

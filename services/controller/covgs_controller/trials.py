@@ -26,11 +26,12 @@ and the head axis is within ``--max-angle`` (10) degrees of the nail's axis
 Output (``--json OUT``)::
 
     {"config": {...}, "results": [{"method", "hammer", "cameras", "trials", "success_rate",
-      "successes", "steps_to_converge": {median, mean, max}, "final_distance_mm": {...},
+      "successes", "reached", "steps_to_converge": {median, mean, max}, "final_distance_mm": {...},
       "final_angle_deg": {...}, "selection_right": {kind: share}, "details": [{"trial", "seed",
       "success", "phase", "steps", "sim_time", "wall_time", "distance_m", "radius_m",
-      "angle_deg", "strike_angle_deg", "first_success_step", "detail", "kicks", "error_norms",
-      "phases", "selection_right", "selection_series", "truth_series"}, ...]}, ...]}
+      "angle_deg", "strike_angle_deg", "first_success_step", "success_frames", "detail", "kicks",
+      "error_norms", "phases", "selection_right", "selection_series", "truth_series"}, ...]},
+      ...]}
 
 ``error_norms[k]`` / ``phases[k]``: the controller's ``ControllerState.error_norm`` (the
 normalised error's norm; a baseline reports its own measure) and phase for the frame ``k``
@@ -423,6 +424,9 @@ class TrialResult:
     angle_deg: float
     strike_angle_deg: float
     first_success_step: int | None
+    # frames of the trial that met the success test: a trial that reached the nail and left
+    # it has some, one that never got there none
+    success_frames: int = 0
     detail: str = ""
     kicks: int = 0  # zero commands the runner sent to a stalled lockstep loop
     error_norms: list[float | None] = field(default_factory=list)  # per step, see the module doc
@@ -585,8 +589,9 @@ class TrialRunner:
                         or self.watch.latest_truth or t0
                 # the first frame of the trial that met the success criterion (the watcher
                 # judged every frame as it came)
-                first_ok = next((k - f0 for k in sorted(self.watch.judged) if k >= f0
-                                 and self.watch.judged[k].success(ns.max_angle)), None)
+                met = [k - f0 for k in sorted(self.watch.judged) if f0 <= k <= end.frame_id
+                       and self.watch.judged[k].success(ns.max_angle)]
+                first_ok = met[0] if met else None
                 phase = final.phase if final is not None else (
                     self.watch.states[-1].phase if self.watch.states else "?")
                 detail = final.detail if final is not None else (
@@ -608,7 +613,8 @@ class TrialRunner:
             phase=phase, steps=end.frame_id - f0, sim_time=end.stamp - t0.stamp,
             wall_time=time.monotonic() - wall0, distance_m=err.distance_m, radius_m=err.radius_m,
             angle_deg=err.angle_deg, strike_angle_deg=err.strike_angle_deg,
-            first_success_step=first_ok, detail=detail, kicks=self._kicks, error_norms=norms, phases=phases,
+            first_success_step=first_ok, success_frames=len(met), detail=detail,
+            kicks=self._kicks, error_norms=norms, phases=phases,
             selection_right=selection_right, selection_series=series,
             truth_series=judged_series,
         )
@@ -620,6 +626,8 @@ def summarise(method: str, hammer: str, cameras: str, results: list[TrialResult]
     return {
         "method": method, "hammer": hammer, "cameras": cameras, "trials": len(results),
         "successes": len(ok), "success_rate": len(ok) / len(results) if results else math.nan,
+        # trials that met the success test at some frame, whether or not they ended there
+        "reached": sum(r.success_frames > 0 for r in results),
         "steps_to_converge": _stats(conv),
         "final_distance_mm": _stats([1e3 * r.distance_m for r in results]),
         "final_angle_deg": _stats([r.angle_deg for r in results]),
@@ -733,13 +741,15 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
                                 for k, v in r.selection_right.items())
                 print(f"  {hammer} #{t:<2} seed {seed:<5} {'OK  ' if r.success else 'FAIL'} "
                       f"{r.phase:<9} steps {r.steps:<4} first-ok {first:<4} "
+                      f"ok-frames {r.success_frames:<4} "
                       f"d {1e3 * r.distance_m:6.1f} mm (r {1e3 * r.radius_m:.0f})  "
                       f"angle {r.angle_deg:5.1f} deg  wall {r.wall_time:5.1f} s  {r.detail}"
                       + (f"  selection right:{right}" if right else ""), flush=True)
             summary = summarise(label, hammer, cameras_name, trial_results)
             results.append(summary)
             print(f"{hammer}: success {summary['successes']}/{summary['trials']} "
-                  f"({100 * summary['success_rate']:.0f}%), median steps "
+                  f"({100 * summary['success_rate']:.0f}%), met the test on the way "
+                  f"{summary['reached']}/{summary['trials']}, median steps "
                   f"{summary['steps_to_converge']['median']}", flush=True)
     finally:
         if runner is not None:

@@ -33,6 +33,10 @@ def test_trials_with_the_oracle_report_success_per_hammer(tmp_path):
     assert d["distance_m"] < d["radius_m"] and d["angle_deg"] < 10.0
     assert 0 < d["steps"] < 600 and d["sim_time"] == pytest.approx(d["steps"] * 0.1, abs=0.05)
     assert d["first_success_step"] is not None and d["first_success_step"] <= d["steps"]
+    # converged: every frame from the first that met the test to the end met it (within 2
+    # frames: a CONVERGED oracle holds where it stopped)
+    assert d["steps"] - d["first_success_step"] - 2 <= d["success_frames"] <= d["steps"] + 1
+    assert res["reached"] == 1
     # the per-step series of the run report: one entry per frame from the reset to the end
     norms, phases = d["error_norms"], d["phases"]
     assert len(norms) == len(phases) == d["steps"] + 1
