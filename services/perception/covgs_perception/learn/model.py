@@ -109,9 +109,11 @@ class ModelConfig:
     # run time, > 0: the tool's part and the target's part of the picks are voted on each on
     # their own, the target's with this share kept per frame and its choices held where they
     # were picked (a target stands still before a fixed camera); 0: the whole instance is one
-    # vote, followed by the features' motion. 0.8 raised Acc in 7 of the 8 cells of the
-    # evaluation videos and the target's share in the frames of closed-loop trials (README)
-    target_vote: float = 0.8
+    # vote, followed by the features' motion. Slow (0.95: a choice held for long gives way after 14
+    # frames of another) because a target that the hammer covers at the nail is lost for a
+    # while and found again: in learned trials the target's part near the nail was right more
+    # often than with 0.8 (README, session 14)
+    target_vote: float = 0.95
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)

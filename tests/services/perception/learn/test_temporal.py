@@ -109,3 +109,18 @@ def test_feature_flow_moves_a_point_with_the_features_around_it() -> None:
     np.testing.assert_allclose(out[0], [15.0, 12.0])  # the median of its three neighbours
     np.testing.assert_allclose(out[1], [180.0, 203.0])
     assert np.isnan(out[2]).all()  # no followed feature near it
+
+
+def test_the_default_target_vote_outlasts_a_covered_target() -> None:
+    """The target's part under the default ``target_vote``: a nail held since the start keeps
+    its choice through 13 frames of another pick (the head covering its top) and gives way on
+    the 14th, where ``vote=0.8``'s decay gives way on the fourth."""
+    from covgs_perception.learn.model import ModelConfig
+
+    nail, elsewhere = A[1:], A[1:] + [0.0, 60.0]
+    for decay, gives_way in ((ModelConfig().target_vote, 14), (0.8, 4)):
+        vf = VoteFilter(decay, 8.0, follow=False)
+        for _ in range(100):
+            vf.update(nail, still)
+        outs = [vf.update(elsewhere, still) for _ in range(20)]
+        assert [np.array_equal(o, elsewhere) for o in outs].index(True) + 1 == gives_way
