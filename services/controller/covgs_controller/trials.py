@@ -236,11 +236,10 @@ class Watcher:
         self.command_at = math.nan  # arrival of the newest command (kicks too)
         self.commands = 0  # commands since the count was last zeroed (kicks are counted by the runner)
         # judging each error frame's selection against the truth of its frame (set up once the
-        # cameras' intrinsics are known): frame -> {constraint kind: right in every camera}
+        # cameras' intrinsics are known): frame -> {constraint kind: (tool's part right,
+        # target's part right) in every camera}; ``right`` is both
         self.specs: dict[str, ConstraintSpec] = {}  # constraint name -> spec; empty: no judging
         self.Ks: dict[str, np.ndarray] = {}
-        self.right: dict[int, dict[str, bool]] = {}
-        # frame -> {constraint kind: (tool's part right, target's part right) in every camera}
         self.parts: dict[int, dict[str, tuple[bool, bool]]] = {}
         # frame -> {constraint kind: (the error's norm over the cameras, in its own units
         # (pixels, sines), the least top-1 score over the cameras)}
@@ -287,7 +286,7 @@ class Watcher:
         if len(self.error_at) > 256:
             for k in sorted(self.error_at)[:-128]:
                 del self.error_at[k]
-        if self.specs and e.image_seq not in self.right:
+        if self.specs and e.image_seq not in self.parts:
             t = self.truths.get(e.image_seq)
             if t is not None:
                 self._judge(e, t)
@@ -296,8 +295,13 @@ class Watcher:
                 for k in sorted(self._unjudged)[:-64]:
                     del self._unjudged[k]
 
+    @property
+    def right(self) -> dict[int, dict[str, bool]]:
+        """Frame -> {constraint kind: the whole choice right in every camera}, from ``parts``."""
+        return {f: {k: tool and target for k, (tool, target) in p.items()}
+                for f, p in self.parts.items()}
+
     def _judge(self, e: GeometricError, t: Truth) -> None:
-        right: dict[str, bool] = {}
         parts: dict[str, tuple[bool, bool]] = {}
         sq: dict[str, float] = {}
         score: dict[str, float] = {}
@@ -308,18 +312,15 @@ class Watcher:
             tool_ok, target_ok = correct_parts(spec, b.pixels, t, b.camera, self.Ks[b.camera])
             was = parts.get(b.kind, (True, True))
             parts[b.kind] = (was[0] and tool_ok, was[1] and target_ok)
-            right[b.kind] = parts[b.kind][0] and parts[b.kind][1]
             sq[b.kind] = sq.get(b.kind, 0.0) + float(np.sum(np.square(b.error)))
             top = float(b.scores[0]) if b.scores.size else math.nan
             score[b.kind] = min(score.get(b.kind, math.inf), top)
-        self.right[e.image_seq] = right
         self.parts[e.image_seq] = parts
         self.sizes[e.image_seq] = {k: (math.sqrt(v), score[k]) for k, v in sq.items()}
-        if len(self.right) > 4096:
-            for k in sorted(self.right)[:-2048]:
-                del self.right[k]
+        if len(self.parts) > 4096:
+            for k in sorted(self.parts)[:-2048]:
+                del self.parts[k]
                 self.sizes.pop(k, None)
-                self.parts.pop(k, None)
 
     def _on_command(self, c: JointCommand) -> None:
         if c.source != KICK_SOURCE:
@@ -597,11 +598,12 @@ class TrialRunner:
                 detail = final.detail if final is not None else (
                     "timeout" if time.monotonic() >= wall_limit else "sim time limit")
                 norms, phases = step_series(self.watch.states, f0, end.frame_id)
-                judged = [r for k, r in self.watch.right.items() if f0 <= k <= end.frame_id]
+                right = self.watch.right
+                judged = [r for k, r in right.items() if f0 <= k <= end.frame_id]
                 kinds = sorted({kind for r in judged for kind in r})
                 selection_right = {kind: float(np.mean([r[kind] for r in judged if kind in r]))
                                    for kind in kinds}
-                series = selection_series(self.watch.right, self.watch.sizes, f0, end.frame_id,
+                series = selection_series(right, self.watch.sizes, f0, end.frame_id,
                                           self.watch.parts)
                 judged_series = truth_series(self.watch.judged, f0, end.frame_id)
         finally:

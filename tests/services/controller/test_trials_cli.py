@@ -73,8 +73,7 @@ def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
     task = load_task("hammering")
     w = Watcher.__new__(Watcher)  # the judging part only: no session
     w.specs = {c.name: c for c in task.constraints}
-    w.Ks, w.right, w.sizes, w._unjudged, w.truths = {"left": K, "right": K}, {}, {}, {}, {}
-    w.parts = {}
+    w.Ks, w.parts, w.sizes, w._unjudged, w.truths = {"left": K, "right": K}, {}, {}, {}, {}
     truth = make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0])
     truth.radii.update({"nail.top": 0.003, "hammer.head_axis": 0.015, "nail.axis": 0.003})
     right = oracle_error(task, truth)
