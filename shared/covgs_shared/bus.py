@@ -415,19 +415,15 @@ def wait_alive(session: zenoh.Session, keys: keys_mod.Keys, service: str, timeou
 def run_forever(node: Node, stop: threading.Event | None = None,
                 before_close: Callable[[], None] | None = None) -> None:
     """Block until SIGINT/SIGTERM (or ``stop``), call ``before_close``, then close the node."""
-    import signal
+    from covgs_shared.procs import StopSignal
 
     ev = stop or threading.Event()
-
-    def _handler(signum: int, frame: Any) -> None:
-        ev.set()
-
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
+    stop_signal = StopSignal(ev.set)
     try:
         while not ev.wait(0.2):
             pass
     finally:
+        stop_signal.close()
         try:
             if before_close is not None:
                 before_close()

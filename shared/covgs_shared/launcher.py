@@ -24,7 +24,9 @@ File format (``compose/sim.yaml`` is the default deployment)::
 
 Each service runs in its own process group; its output lines are prefixed with its name. On
 Ctrl-C or SIGTERM the services stop in reverse start order: SIGINT to each group, SIGKILL
-after ``grace`` seconds, so nothing is left behind.
+after ``grace`` seconds, so nothing is left behind. Each service gets the launcher's pid in
+``COVGS_PARENT_PID``; a covgs service (``procs.StopSignal``) stops by itself when its launcher
+dies without stopping it.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ from typing import IO, Any
 
 import yaml
 
-from covgs_shared.procs import signal_group
+from covgs_shared.procs import PARENT_PID_ENV, StopSignal, signal_group
 
 RESTART_POLICIES = ("never", "on-failure", "always")
 READY_MODES = ("alive", "started")
@@ -291,6 +293,7 @@ class Launcher:
         env = dict(os.environ)
         env.update(proc.spec.env)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env[PARENT_PID_ENV] = str(os.getpid())  # a service outlives no launcher (StopSignal)
         if self.spec.root:
             env.setdefault("COVGS_ROOT", self.spec.root)
         proc.popen = subprocess.Popen(
@@ -396,18 +399,18 @@ class Launcher:
             self._session.close()
             self._session = None
 
-    def request_stop(self, *_: Any) -> None:
+    def request_stop(self) -> None:
         self._stop.set()
 
     def run(self) -> int:
-        signal.signal(signal.SIGINT, self.request_stop)
-        signal.signal(signal.SIGTERM, self.request_stop)
+        stop_signal = StopSignal(self.request_stop)
         try:
             if self.start_all():
                 self.watch()
         finally:
             self.stop_all()
             self.print_status()
+            stop_signal.close()
         return self.exit_code
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from covgs_shared.launcher import ComposeError, load_compose
+from covgs_shared.procs import signal_group
 
 from ..conftest import covgs_cmd, free_port, wait_until
 
@@ -121,6 +122,30 @@ def test_dependency_order_waits_for_liveliness_and_sigterm_leaves_no_process(tmp
         if "started pid" in line:
             pid = int(line.split("started pid ")[1].split(":")[0])
             assert not pid_alive(pid), line
+
+
+def test_a_killed_launcher_leaves_no_service_behind(tmp_path):
+    # SIGKILL gives the launcher no chance to stop anything; the services notice on their own
+    pidfile = tmp_path / "svc.pid"
+    service = ("import os, threading; from covgs_shared.procs import StopSignal; "
+               "e = threading.Event(); StopSignal(e.set); "
+               f"open({str(pidfile)!r}, 'w').write(str(os.getpid())); e.wait()")
+    compose = write(tmp_path, f"""
+        services:
+          svc:
+            command: [{sys.executable!r}, -c, {service!r}]
+            ready: started
+    """)
+    proc = subprocess.Popen(covgs_cmd("up", str(compose)), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        pid = int(wait_until(lambda: pidfile.exists() and pidfile.read_text().strip(), timeout=30,
+                             what="the service's pid"))
+        proc.kill()
+        proc.wait()
+        wait_until(lambda: not pid_alive(pid), timeout=10, what="the service to stop by itself")
+    finally:
+        signal_group(proc.pid, signal.SIGKILL)
 
 
 @pytest.mark.parametrize("body, field", [

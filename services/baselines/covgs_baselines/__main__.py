@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -26,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from covgs_shared.bus import SessionArgs, add_session_args
+from covgs_shared.procs import StopSignal
 
 if TYPE_CHECKING:
     from covgs_baselines.service import BaselineService
@@ -107,8 +107,7 @@ def _in_policy_order(names: list[str], box: dict[str, Any],
 def _serve(factory: Callable[[], BaselineService]) -> int:
     svc = factory()
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    StopSignal(stop.set)
     svc.start()
     try:
         while not stop.wait(0.2):

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 
 from covgs_shared.bus import Node, SessionArgs, add_session_args
 from covgs_shared.keys import check_chunk
 from covgs_shared.messages import Image
+from covgs_shared.procs import StopSignal
 
 from covgs_camera_bridge.calibration import CalibrationError, load_calibration
 from covgs_camera_bridge.pipeline import Pipeline, PipelineConfig
@@ -64,8 +64,7 @@ def main(argv: list[str], prog: str = "covgs camera-bridge") -> int:
         print(f"{prog}: {e}", file=sys.stderr)
         return 1
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    StopSignal(stop.set)
     pipeline.start()
     try:
         while not stop.wait(0.2):

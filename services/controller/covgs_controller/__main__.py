@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 
 from covgs_shared.bus import SessionArgs, add_session_args
+from covgs_shared.procs import StopSignal
 
 from covgs_controller.scaling import parse_scales
 from covgs_controller.service import ERROR_SOURCES, ControllerOptions, ControllerService
@@ -111,8 +111,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
                              describe_timeout=ns.describe_timeout)
     svc = ControllerService(SessionArgs.from_namespace(ns), opts, instance=ns.instance)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    StopSignal(stop.set)
     svc.start()
     try:
         while not stop.wait(0.2):

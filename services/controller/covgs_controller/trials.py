@@ -72,7 +72,7 @@ import zenoh
 from covgs_shared.bus import SessionArgs, add_session_args, alive, open_session
 from covgs_shared.judge import correct_parts
 from covgs_shared.messages import KIND_ABBREV, ControllerState, GeometricError, JointCommand, Truth
-from covgs_shared.procs import free_port, signal_group
+from covgs_shared.procs import PARENT_PID_ENV, free_port, signal_group
 from covgs_shared.task import ConstraintSpec, load_task
 from covgs_shared.wire import WireError, decode_as
 
@@ -165,7 +165,8 @@ class Services:
         log.write(f"$ {shlex.join(argv)}\n".encode())
         log.flush()
         p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             start_new_session=True, env=self.env)
+                             start_new_session=True,
+                             env={**self.env, PARENT_PID_ENV: str(os.getpid())})
         self.procs[name] = p
         return p
 

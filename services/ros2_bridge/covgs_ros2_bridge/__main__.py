@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 
 from covgs_shared.bus import SessionArgs, add_session_args
+from covgs_shared.procs import StopSignal
 
 from covgs_ros2_bridge.bridge import Ros2Bridge, Topics
 from covgs_ros2_bridge.mapping import parse_image_topic
@@ -48,8 +48,7 @@ def main(argv: list[str], prog: str = "covgs ros2-bridge") -> int:
     logging.getLogger("covgs.ros2_bridge").info(
         "ROS keys: %s", ", ".join(f"{k}={v}" for k, v in bridge.ros_keys.items()))
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    StopSignal(stop.set)
     try:
         while not stop.wait(0.2):
             pass

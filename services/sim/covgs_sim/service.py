@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import threading
 import time
 from concurrent.futures import Future
@@ -40,6 +39,7 @@ from covgs_shared.messages import (
     RobotDescription,
     Truth,
 )
+from covgs_shared.procs import StopSignal
 
 from covgs_sim.cameras import load_cameras
 from covgs_sim.demos import default_workers
@@ -365,11 +365,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs sim") -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     svc = SimService(ns, SessionArgs.from_namespace(ns))
 
-    def _handler(signum: int, frame: Any) -> None:
-        svc.stop()
-
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
+    StopSignal(svc.stop)
     svc.run()
     return 0
 
