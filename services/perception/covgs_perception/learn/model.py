@@ -114,12 +114,17 @@ class ModelConfig:
     # while and found again: in learned trials the target's part near the nail was right more
     # often than with 0.8 (README, session 14)
     target_vote: float = 0.95
+    # run time, > 0 (with target_vote on): while the tool's voted part is within this many px
+    # (640 x 480 view) of the target's, the target's votes are held: the frames in which the
+    # hammer covers the nail are the ones whose target picks are wrong (session 14), and the
+    # choice made before it came near stands. 0: off
+    target_hold: float = 0.0
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
-            "target_vote")
+            "target_vote", "target_hold")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -376,11 +381,21 @@ class TaskModel:
             [((camera, index, 0), list(groups[0]), self.cfg.vote, True),
              ((camera, index, 1), list(groups[1]), self.cfg.target_vote, False)])
         out = np.full((k, 2), np.nan)
+        tool: np.ndarray | None = None
         for key, nodes, decay, follow in parts:
             vf = self._votes.get(key)
             if vf is None:
                 vf = self._votes[key] = VoteFilter(decay, radius, follow=follow)
-            part = vf.update(None if pick is None else pick[nodes], flow)  # each sees each frame
+            hold = False
+            if len(key) == 3 and key[2] == 1 and self.cfg.target_hold > 0:
+                held = vf.current
+                hold = tool is not None and held is not None and bool(
+                    np.linalg.norm(tool[:, None, :] - held[None, :, :], axis=-1).min()
+                    < self.cfg.target_hold * _px_scale(feats))
+            # each sees each frame
+            part = vf.update(None if pick is None else pick[nodes], flow, hold=hold)
+            if len(key) == 3 and key[2] == 0:
+                tool = part
             if part is not None:
                 out[nodes] = part
         return out if np.isfinite(out).all() else None

@@ -63,12 +63,22 @@ class VoteFilter:
         self.hypotheses = []
         self._current = None
 
-    def update(self, pick: np.ndarray | None, flow: Flow | None) -> np.ndarray | None:
+    @property
+    def current(self) -> np.ndarray | None:
+        """The choice sent last (k, 2), None when there is none."""
+        return None if self._current is None else self._current.xy.copy()
+
+    def update(self, pick: np.ndarray | None, flow: Flow | None,
+               hold: bool = False) -> np.ndarray | None:
         """One frame: ``pick`` (k, 2) the selector's top-1 (None: it found none), ``flow`` from
         the previous frame to this one (None: the frames are not related, start afresh).
-        Returns the filtered choice (k, 2), None when there is none."""
+        ``hold``: this frame's pick is not to be believed (the target is covered by the tool),
+        so the votes stay as they are and the pick adds none. Returns the filtered choice
+        (k, 2), None when there is none."""
         if flow is None:
             self.reset()
+        elif hold:
+            return self.current
         elif self.hypotheses and self.follow:
             self._follow(flow)
         for h in self.hypotheses:

@@ -124,3 +124,18 @@ def test_the_default_target_vote_outlasts_a_covered_target() -> None:
             vf.update(nail, still)
         outs = [vf.update(elsewhere, still) for _ in range(20)]
         assert [np.array_equal(o, elsewhere) for o in outs].index(True) + 1 == gives_way
+
+
+def test_a_held_filter_keeps_its_choice_and_its_votes_whatever_is_picked() -> None:
+    nail, elsewhere = A[1:], A[1:] + [0.0, 60.0]
+    vf = VoteFilter(0.95, 8.0, follow=False)
+    for _ in range(100):
+        vf.update(nail, still)
+    votes = vf.hypotheses[0].votes
+    for _ in range(50):  # the tool covers the nail: fifty frames of a wrong pick, not believed
+        np.testing.assert_array_equal(vf.update(elsewhere, still, hold=True), nail)
+    assert [h.votes for h in vf.hypotheses] == [votes]
+    # uncovered, the wrong pick needs as long as ever to take over
+    outs = [vf.update(elsewhere, still) for _ in range(20)]
+    assert [np.array_equal(o, elsewhere) for o in outs].index(True) + 1 == 14
+    assert vf.update(None, None, hold=True) is None  # unrelated frames start afresh, held or not
