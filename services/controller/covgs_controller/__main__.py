@@ -71,6 +71,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="a backtrack that finds |E| still high back where it was least stays "
                         "there (CONVERGED) once the least was under this times the first |E| "
                         "(0: off)")
+    p.add_argument("--deadband-k", type=float, default=d.deadband_k,
+                   help="each error component is shrunk towards zero by this many robust standard "
+                        "deviations of its recent innovations, for the law, the progress tests "
+                        "and convergence (0: off)")
     p.add_argument("--period", type=float, default=d.period, help="control period assumed until measured (s)")
     p.add_argument("--scale", type=parse_scales, default={},
                    help="per-form error divisors, e.g. point_to_point=560,parallel=1 "
@@ -101,7 +105,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
                         null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
                         gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,
                         backtrack=ns.backtrack, trust_ref=ns.trust_ref,
-                        secant_skips_jumps=ns.secant_skips_jumps, settle_share=ns.settle_share)
+                        secant_skips_jumps=ns.secant_skips_jumps, settle_share=ns.settle_share,
+                        deadband_k=ns.deadband_k)
     except ValueError as exc:  # the field's flag is its name with dashes
         name = str(exc).split()[0]
         print(f"{prog}: --{name.replace('_', '-')}{str(exc)[len(name):]}", file=sys.stderr)

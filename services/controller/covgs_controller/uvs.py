@@ -350,6 +350,14 @@ class UVSConfig:
     # believed is a new selection). Learned trials, seed 900: mean distance 108 -> 70 mm; the
     # oracle's trials are the same to the step (README)
     secant_skips_jumps: bool = True
+    # noise deadband (deadband_k > 0): the law, the progress tests and the convergence test read
+    # each component shrunk towards zero by deadband_k robust standard deviations (1.4826
+    # median |r|) of its last gate_window innovations, sign(e) max(|e| - k s, 0). A learned
+    # line-to-line error sits at 0.1-0.2 with the hammer within 3 degrees of the nail and
+    # jumps by as much from frame to frame; servoing it moved the arm off the nail and its stall
+    # re-probed there (README). What is within the noise is as good as this error gets: it
+    # moves nothing, and when every component is within it the controller converges. 0: off
+    deadband_k: float = 0.0
     sigma0: float = 0.02
     mu_max: float = 0.02
     max_step: float = 0.1  # rad per control period, any joint
@@ -367,7 +375,7 @@ class UVSConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k", "backtrack", "trust_ref",
-                     "settle_share"):
+                     "settle_share", "deadband_k"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -672,6 +680,11 @@ class UVSController:
                 # whose last value was the gate's stand-in makes no secant (a held row has
                 # the prediction's zero residual anyway)
                 de = np.where(self._jumped, self.J @ dq, de)
+            if cfg.deadband_k > 0:
+                # a row whose predicted change is within its noise band measures the noise,
+                # not the slope: near the goal the steps are small and such secants wreck J
+                band = self._deadband(de.shape[0])
+                de = np.where(np.abs(self.J @ dq) < band, self.J @ dq, de)
             if float(np.linalg.norm(dq)) > cfg.broyden_min_step:
                 J_new = broyden_update(self.J, dq, de, cfg.broyden_alpha)
                 c_new = condition_number(J_new, self.rank)
@@ -690,9 +703,13 @@ class UVSController:
 
         self.gains = (trust_gains(np.stack(self._innovations), cfg.trust_ref)
                       if self._innovations else np.ones(e.shape[0]))
-        ew = self.gains * e  # what the law drives and the progress tests judge
+        band = self._deadband(e.shape[0])
+        ew = shrink(self.gains * e, band)  # what the law drives and the progress tests judge
         norm = float(np.linalg.norm(ew))
-        self._norm_w = float(np.linalg.norm(self.gains * raw))  # ungated, for the backtrack
+        # ungated, for the backtrack
+        self._norm_w = float(np.linalg.norm(shrink(self.gains * raw, band)))
+        if cfg.deadband_k > 0:
+            raw_norm = float(np.linalg.norm(shrink(raw, band)))
         self._best = min(self._best, norm)
         if norm < self._least:
             self._least, self._q_least = norm, q.copy()
@@ -700,10 +717,15 @@ class UVSController:
         self._growing = self._growing + 1 if norm > last else 0
         self._recent.append(norm)
         stalled = self._stalled()
-        if norm > cfg.tolerance:
+        # with the deadband, a converged error is one within the noise: flat is what it does
+        # there, and its least is about zero, so neither a stall nor growth over twice the
+        # least says that J no longer fits; it goes back to SERVO (hysteresis) first
+        probing_allowed = cfg.deadband_k <= 0 or self.phase != PHASE_CONVERGED
+        if norm > cfg.tolerance and probing_allowed:
             if self._growing >= cfg.diverge_frames and norm > cfg.diverge_factor * self._best:
                 return self._start_explore((e, q), f"re-probe: error grew to {norm:.3g}")
-            if stalled:
+            # a stall within a band's width of the noise is as far as this error goes
+            if stalled and not (cfg.deadband_k > 0 and norm <= float(np.linalg.norm(band))):
                 return self._start_explore((e, q), f"re-probe: stalled at {norm:.3g}")
 
         # the phase follows what was measured, never a prediction standing in for it
@@ -714,12 +736,24 @@ class UVSController:
         elif self.phase == PHASE_CONVERGED and raw_norm > cfg.hysteresis * cfg.tolerance:
             self.phase = PHASE_SERVO
             self.detail = f"left tolerance: |E| {raw_norm:.3g}"
+            if cfg.deadband_k > 0:  # the progress tests start afresh from here
+                self._recent.clear()
+                self._growing = 0
+                self._best = norm
         elif self.phase not in (PHASE_SERVO, PHASE_CONVERGED):
             self.phase = PHASE_SERVO
         return control_velocity(self.J, ew, cfg.gain, sigma0=cfg.sigma0, mu_max=cfg.mu_max,
                                 rcond=cfg.rcond, q=q, lower=self.lower, upper=self.upper,
                                 null_gain=cfg.null_gain, dt=self.period,
                                 margin=cfg.limit_margin, zone=cfg.limit_zone)
+
+    def _deadband(self, m: int) -> np.ndarray:
+        """Per component (m,): ``deadband_k`` robust standard deviations of the recent
+        innovations; zeros while fewer than 5 are known (just after an exploration) or off."""
+        if self.cfg.deadband_k <= 0 or len(self._innovations) < 5 \
+                or self._innovations[-1].shape[0] != m:
+            return np.zeros(m)
+        return self.cfg.deadband_k * 1.4826 * np.median(np.stack(self._innovations), axis=0)
 
     def _stalled(self) -> bool:
         """Did |E| fall by less than ``stall_drop`` over the last ``stall_frames`` frames? The
@@ -743,6 +777,13 @@ class UVSController:
         return limit_velocity(qdot, vmax=self.vmax, dt=self.period, max_step=self.cfg.max_step,
                               q=q, lower=self.lower, upper=self.upper,
                               margin=self.cfg.limit_margin)
+
+
+def shrink(e: np.ndarray, band: np.ndarray) -> np.ndarray:
+    """Soft threshold: each component moved towards zero by its ``band``, none past it.
+
+    Shapes: e, band (m,); band >= 0."""
+    return np.sign(e) * np.maximum(np.abs(e) - band, 0.0)
 
 
 def _vec(v: np.ndarray | None, n: int, fill: float) -> np.ndarray:

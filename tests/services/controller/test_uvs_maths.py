@@ -19,6 +19,7 @@ from covgs_controller.uvs import (
     null_space_projector,
     numerical_jacobian,
     robust_sigma,
+    shrink,
     task_rank,
     trust_gains,
 )
@@ -580,3 +581,39 @@ def test_trust_drives_a_jumping_component_gently():
         q = q + 0.1 * qdot
     g = np.median(np.stack(gains[10:]), axis=0)
     assert g[0] > 0.9 and g[1] > 0.9 and g[2] < 0.3, g
+
+
+def test_shrink_moves_each_component_towards_zero_by_its_band_and_never_past_it():
+    got = shrink(np.array([0.3, -0.05, -0.3, 0.0]), np.array([0.1, 0.1, 0.5, 0.0]))
+    np.testing.assert_allclose(got, [0.2, 0.0, 0.0, 0.0])
+
+
+def _noisy_goal_run(deadband_k: float, seed: int) -> tuple[int | None, int, float]:
+    """A linear plant whose error, once the arm moves, has N(0, 0.003) on three components and
+    0.1 + N(0, 0.08) on the fourth: a learned line-to-line error near the goal, biased and
+    jumping by as much as its size from frame to frame. -> (the first CONVERGED frame or None,
+    explorations, the three quiet components' true |A q| at the end)."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 0.5, (4, 7))
+    ctrl = UVSController(7, UVSConfig(deadband_k=deadband_k))
+    q = rng.uniform(-0.3, 0.3, 7)
+    first = None
+    for k in range(400):
+        noise = np.zeros(4)
+        if k >= UVSConfig().noise_frames:  # still images at rest give the same selection
+            noise[:3] = rng.normal(0.0, 0.003, 3)
+            noise[3] = 0.1 + rng.normal(0.0, 0.08)
+        qdot = ctrl.step(A @ q + noise, q, k * 0.1)
+        if first is None and ctrl.phase == "CONVERGED":
+            first = k
+        q = q + qdot * 0.1
+    return first, ctrl.stats["explorations"], float(np.linalg.norm((A @ q)[:3]))
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_the_deadband_converges_where_noise_keeps_the_plain_controller_probing(seed):
+    plain_first, plain_explorations, _ = _noisy_goal_run(0.0, seed)
+    first, explorations, quiet = _noisy_goal_run(2.0, seed)
+    assert plain_first is None and plain_explorations >= 3  # re-probing at the floor, for ever
+    assert first is not None and explorations < plain_explorations
+    assert quiet < 0.02  # and what can be servoed was: ten times its noise before the start
