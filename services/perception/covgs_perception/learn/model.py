@@ -117,8 +117,11 @@ class ModelConfig:
     # run time, > 0 (with target_vote on): while the tool's voted part is within this many px
     # (640 x 480 view) of the target's, the target's votes are held: the frames in which the
     # hammer covers the nail are the ones whose target picks are wrong (session 14), and the
-    # choice made before it came near stands. 0: off
-    target_hold: float = 0.0
+    # choice made before it came near stands. 0: off. A model file made before it existed
+    # gets this default. With 40 the validation videos' Acc rose in 5 of 6 cells (B's LL
+    # 79.7 -> 84.8%, C's 42.1 -> 49.4%) and the target's part near the nail in learned trials
+    # was right more often (README, session 15)
+    target_hold: float = 40.0
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)

@@ -301,7 +301,7 @@ def test_the_target_hold_keeps_the_targets_choice_while_the_tool_is_near_it() ->
     assert all(np.array_equal(o[1], nail) for o in outs)
     # without the hold the covered nail gives way after 14 frames
     m2 = _model(False, stick=0.0)
-    m2.set_run_time(vote=0.8, target_vote=0.95)
+    m2.set_run_time(vote=0.8, target_vote=0.95, target_hold=0.0)
     for _ in range(100):
         m2._voted(feats, "cam0", 0, np.stack([far, nail]), groups)
     outs = [m2._voted(feats, "cam0", 0, np.stack([near, elsewhere]), groups) for _ in range(30)]
