@@ -721,11 +721,13 @@ class UVSController:
         # there, and its least is about zero, so neither a stall nor growth over twice the
         # least says that J no longer fits; it goes back to SERVO (hysteresis) first
         probing_allowed = cfg.deadband_k <= 0 or self.phase != PHASE_CONVERGED
-        if norm > cfg.tolerance and probing_allowed:
+        # and an error within a band's width of the noise is as far as this error goes: its
+        # stall is no sign of a wrong J, nor is its growth from a least of about zero
+        near_noise = cfg.deadband_k > 0 and norm <= float(np.linalg.norm(band))
+        if norm > cfg.tolerance and probing_allowed and not near_noise:
             if self._growing >= cfg.diverge_frames and norm > cfg.diverge_factor * self._best:
                 return self._start_explore((e, q), f"re-probe: error grew to {norm:.3g}")
-            # a stall within a band's width of the noise is as far as this error goes
-            if stalled and not (cfg.deadband_k > 0 and norm <= float(np.linalg.norm(band))):
+            if stalled:
                 return self._start_explore((e, q), f"re-probe: stalled at {norm:.3g}")
 
         # the phase follows what was measured, never a prediction standing in for it
