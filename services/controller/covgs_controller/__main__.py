@@ -39,6 +39,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--joints", type=_joints, default=None,
                    help="controlled joint indices, e.g. 0,1,2 (default all)")
     p.add_argument("--probe-delta", type=float, default=d.probe_delta, help="exploratory joint motion (rad)")
+    p.add_argument("--reprobe-delta", type=float, default=d.reprobe_delta,
+                   help="exploratory joint motion of a re-probe (rad; 0: --probe-delta)")
     p.add_argument("--broyden-alpha", type=float, default=d.broyden_alpha, help="Broyden step size in (0, 1]")
     p.add_argument("--cond-max", type=float, default=d.cond_max,
                    help="roll back Jacobian updates above this condition number")
@@ -100,7 +102,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         cfg = UVSConfig(gain=ns.gain, tolerance=ns.tolerance, converge_frames=ns.converge_frames,
-                        probe_delta=ns.probe_delta, broyden_alpha=ns.broyden_alpha,
+                        probe_delta=ns.probe_delta, reprobe_delta=ns.reprobe_delta,
+                        broyden_alpha=ns.broyden_alpha,
                         cond_max=ns.cond_max, max_step=ns.max_step, max_velocity=ns.max_velocity,
                         null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
                         gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,

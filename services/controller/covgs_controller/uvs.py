@@ -300,6 +300,10 @@ class UVSConfig:
     converge_frames: int = 5
     hysteresis: float = 2.0
     probe_delta: float = 0.1  # rad
+    # rad, the probes of a re-probe (an episode's later explorations); 0: probe_delta. A
+    # learned trial spends some 60% of its frames exploring, and each exploration swings the
+    # face some 40 mm each way from where the servo had brought it (README)
+    reprobe_delta: float = 0.0
     probe_max_scale: float = 4.0  # a rejected probe doubles d up to this factor
     probe_retries: int = 2
     probe_gain: float = 0.8  # fraction of the remaining distance commanded per period
@@ -371,6 +375,8 @@ class UVSConfig:
     def __post_init__(self) -> None:
         if not 0 < self.broyden_alpha <= 1:
             raise ValueError(f"broyden_alpha must be in (0, 1], got {self.broyden_alpha}")
+        if self.reprobe_delta < 0:
+            raise ValueError(f"reprobe_delta must be >= 0, got {self.reprobe_delta}")
         for name in ("probe_frames", "noise_frames", "gate_window"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -524,7 +530,9 @@ class UVSController:
             start = self._q_least
             self.detail = f"{why}; back to where |E| was {self._least:.3g}"
             self.stats["backtracks"] += 1
-        self._explorer = self._explore(obs, start)
+        delta = (self.cfg.reprobe_delta if self._explorations > 1 and self.cfg.reprobe_delta > 0
+                 else self.cfg.probe_delta)
+        self._explorer = self._explore(obs, start, delta)
         return next(self._explorer)
 
     def _explore_step(self, obs: Obs) -> np.ndarray:
@@ -556,11 +564,12 @@ class UVSController:
                        f"noise {self.noise:.2g}")
         return self._servo_step(*last)
 
-    def _explore(self, obs: Obs, start: np.ndarray | None = None
+    def _explore(self, obs: Obs, start: np.ndarray | None = None, base: float | None = None
                  ) -> Generator[np.ndarray, Obs, tuple[np.ndarray, Obs]]:
         cfg = self.cfg
+        base = cfg.probe_delta if base is None else base
         if start is not None:
-            obs = yield from self._move_to(start, obs, cfg.probe_delta)
+            obs = yield from self._move_to(start, obs, base)
         e, q = obs
         q0 = q.copy()
         samples = [e]
@@ -579,7 +588,7 @@ class UVSController:
         J = np.zeros((e.shape[0], self.n))
         useful = 0
         for j in range(self.n):
-            delta = cfg.probe_delta
+            delta = base
             for _ in range(cfg.probe_retries + 1):
                 self.stats["probes"] += 1
                 lo = max(q0[j] - delta, self.lower[j] + cfg.limit_margin)
@@ -602,8 +611,8 @@ class UVSController:
                     useful += 1
                     break
                 self.stats["probes_rejected"] += 1
-                delta = min(2.0 * delta, cfg.probe_delta * cfg.probe_max_scale)
-            obs = yield from self._move_to(q0, obs, cfg.probe_delta)
+                delta = min(2.0 * delta, base * cfg.probe_max_scale)
+            obs = yield from self._move_to(q0, obs, base)
         if useful == 0:
             raise ExplorationFailed("no joint changes the error above the noise level")
         return J, obs

@@ -617,3 +617,27 @@ def test_the_deadband_converges_where_noise_keeps_the_plain_controller_probing(s
     assert plain_first is None and plain_explorations >= 3  # re-probing at the floor, for ever
     assert first is not None and explorations < plain_explorations
     assert quiet < 0.02  # and what can be servoed was: ten times its noise before the start
+
+
+def _max_swing(ctrl: UVSController, A: np.ndarray, q: np.ndarray) -> tuple[float, np.ndarray]:
+    """Run one exploration from ``q``: (the largest joint excursion from ``q``, the end q)."""
+    q0 = q.copy()
+    swing = 0.0
+    for k in range(200):
+        qdot = ctrl.step(A @ q + np.array([0.3, 0.0, 0.0]), q, 0.1 * k)
+        if ctrl.phase != "EXPLORE":
+            return swing, q
+        q = q + qdot * 0.1
+        swing = max(swing, float(np.max(np.abs(q - q0))))
+    return swing, q
+
+
+def test_a_reprobe_swings_the_joints_by_reprobe_delta_the_first_exploration_by_probe_delta():
+    A = np.random.default_rng(4).normal(0.0, 0.5, (3, 4))
+    ctrl = UVSController(4, UVSConfig(probe_delta=0.1, reprobe_delta=0.02, backtrack=0.0))
+    first, q = _max_swing(ctrl, A, np.zeros(4))
+    assert ctrl.phase == "SERVO"
+    ctrl._start_explore((A @ q, q), "re-probe: the test's")
+    second, _ = _max_swing(ctrl, A, q)
+    # a probe counts as reached within probe_reach (a quarter) of its d
+    assert 0.075 <= first <= 0.105 and 0.015 <= second <= 0.021, (first, second)
