@@ -61,6 +61,11 @@ controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motion
 4. CONVERGED when ``||E|| < tolerance`` for ``converge_frames`` frames in a row; back to SERVO
    when it exceeds ``hysteresis * tolerance``.
 
+Two options, off by default (the README has what they did in the learned trials): a noise
+deadband (``deadband_k``: each component shrunk towards zero by k robust standard deviations
+of its recent innovations, :func:`shrink`, for the law, the progress tests and convergence),
+and smaller probes for the re-probes (``reprobe_delta``).
+
 The controller is driven by observations, never by a clock: :meth:`UVSController.step` takes
 one (error, joints, stamp) sample and returns one velocity command, so a lockstep plant gets
 exactly one command per frame.
@@ -681,6 +686,7 @@ class UVSController:
         raw_norm = self.error_norm
         raw = e
         e = self._gate(e, q)
+        band = self._deadband(e.shape[0])  # zeros without the deadband
         if self._prev is not None:
             dq = q - self._prev[1]
             de = e - self._prev[0]
@@ -692,7 +698,6 @@ class UVSController:
             if cfg.deadband_k > 0:
                 # a row whose predicted change is within its noise band measures the noise,
                 # not the slope: near the goal the steps are small and such secants wreck J
-                band = self._deadband(de.shape[0])
                 de = np.where(np.abs(self.J @ dq) < band, self.J @ dq, de)
             if float(np.linalg.norm(dq)) > cfg.broyden_min_step:
                 J_new = broyden_update(self.J, dq, de, cfg.broyden_alpha)
@@ -712,7 +717,6 @@ class UVSController:
 
         self.gains = (trust_gains(np.stack(self._innovations), cfg.trust_ref)
                       if self._innovations else np.ones(e.shape[0]))
-        band = self._deadband(e.shape[0])
         ew = shrink(self.gains * e, band)  # what the law drives and the progress tests judge
         norm = float(np.linalg.norm(ew))
         # ungated, for the backtrack
