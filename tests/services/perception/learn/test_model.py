@@ -287,29 +287,25 @@ def test_run_time_settings_change_the_pruning_and_name_a_bad_field() -> None:
 def test_the_target_hold_keeps_the_targets_choice_while_the_tool_is_near_it() -> None:
     from types import SimpleNamespace
 
-    m = _model(False, stick=0.0)
-    m.set_run_time(vote=0.8, target_vote=0.95, target_hold=40.0)
     xy = np.array([[0.0, 0.0]])
     feats = SimpleNamespace(size=(640, 480), xy=xy, xy_before=xy)  # a 640 x 480 view, still
     groups = ((0,), (1,))  # point-to-point: the tool's node, the target's node
     nail, elsewhere = np.array([300.0, 200.0]), np.array([300.0, 260.0])
     far, near = np.array([100.0, 100.0]), np.array([310.0, 190.0])  # 14 px from the nail
-    for _ in range(100):
-        m._voted(feats, "cam0", 0, np.stack([far, nail]), groups)
+
+    def targets(hold: float, tool: np.ndarray) -> list[np.ndarray]:
+        """100 frames of the nail picked with the tool far, then 30 of a pick elsewhere with
+        the tool at ``tool``: the target's part sent in those 30."""
+        m = _model(False, stick=0.0)
+        m.set_run_time(vote=0.8, target_vote=0.95, target_hold=hold)
+        for _ in range(100):
+            m._voted(feats, "cam0", 0, np.stack([far, nail]), groups)
+        return [m._voted(feats, "cam0", 0, np.stack([tool, elsewhere]), groups)[1]
+                for _ in range(30)]
+
     # the tool comes to the nail and covers it: the target's picks go elsewhere for 30 frames
-    outs = [m._voted(feats, "cam0", 0, np.stack([near, elsewhere]), groups) for _ in range(30)]
-    assert all(np.array_equal(o[1], nail) for o in outs)
+    assert all(np.array_equal(t, nail) for t in targets(40.0, near))
     # without the hold the covered nail gives way after 14 frames
-    m2 = _model(False, stick=0.0)
-    m2.set_run_time(vote=0.8, target_vote=0.95, target_hold=0.0)
-    for _ in range(100):
-        m2._voted(feats, "cam0", 0, np.stack([far, nail]), groups)
-    outs = [m2._voted(feats, "cam0", 0, np.stack([near, elsewhere]), groups) for _ in range(30)]
-    assert np.array_equal(outs[-1][1], elsewhere)
+    assert np.array_equal(targets(0.0, near)[-1], elsewhere)
     # a tool that stays far does not hold the target: a lasting new pick takes over
-    m3 = _model(False, stick=0.0)
-    m3.set_run_time(vote=0.8, target_vote=0.95, target_hold=40.0)
-    for _ in range(100):
-        m3._voted(feats, "cam0", 0, np.stack([far, nail]), groups)
-    outs = [m3._voted(feats, "cam0", 0, np.stack([far, elsewhere]), groups) for _ in range(30)]
-    assert np.array_equal(outs[-1][1], elsewhere)
+    assert np.array_equal(targets(40.0, far)[-1], elsewhere)
