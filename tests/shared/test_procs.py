@@ -21,7 +21,9 @@ def test_a_signal_while_the_main_thread_holds_the_events_lock_still_stops():
     try:
         with ev._cond:  # type: ignore[attr-defined]  # what Event.wait holds
             os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(0.3)  # the handler has run by now, in this thread
+            deadline = time.monotonic() + 5.0
+            while not stop.received and time.monotonic() < deadline:
+                time.sleep(0.01)  # the handler runs here, in this thread, between two sleeps
             assert stop.received == [signal.SIGTERM]
             assert not ev.is_set()  # the callback waits for the lock, in its own thread
         assert ev.wait(5.0)
@@ -70,7 +72,6 @@ def test_a_child_of_the_launcher_stops_when_the_launcher_is_killed():
         assert parent.stdout is not None
         int(parent.stdout.readline())
         assert parent.stdout.readline().strip() == "popped"  # its own children won't inherit it
-        time.sleep(0.2)
         parent.kill()  # SIGKILL: no chance to stop the child
         t0 = time.monotonic()
         assert parent.stdout.readline().strip() == "stopped"
