@@ -45,6 +45,7 @@ class ReferenceBridge:
         self._cmd = np.zeros(len(JOINTS))
         self._expiry = 0.0
         self._source = ""
+        self._lost: set[str] = set()  # controllers whose token went: their late commands are void
         self._stop = threading.Event()
         self.desc = RobotDescription(
             robot=self.keys.robot, joint_names=JOINTS, lower=LOWER, upper=UPPER,
@@ -70,7 +71,8 @@ class ReferenceBridge:
         # BRIDGE.md: valid until min(stamp, receipt) + min(ttl, command_ttl_max)
         expiry = min(cmd.stamp, now) + min(cmd.ttl, TTL_MAX)
         if (len(names) != cmd.velocities.shape[0] or set(names) - set(JOINTS)
-                or not np.all(np.isfinite(cmd.velocities)) or expiry <= now):
+                or not np.all(np.isfinite(cmd.velocities)) or expiry <= now
+                or (cmd.source and cmd.source in self._lost)):
             self.node.counters.inc("commands.rejected")
             return
         v = np.zeros(len(JOINTS))
@@ -82,12 +84,17 @@ class ReferenceBridge:
             self._source = cmd.source
 
     def _on_controller_token(self, sample: zenoh.Sample) -> None:
-        if self.fault == "ignore-controller" or sample.kind != zenoh.SampleKind.DELETE:
+        if self.fault == "ignore-controller":
             return
         _, instance = self.keys.parse_alive(str(sample.key_expr))
         with self._lock:
-            if instance and instance == self._source:
-                self._expiry = 0.0
+            if sample.kind != zenoh.SampleKind.DELETE:
+                self._lost.discard(instance)
+            elif instance:
+                # BRIDGE.md rule 5: a command can arrive after its sender's token is deleted
+                self._lost.add(instance)
+                if instance == self._source:
+                    self._expiry = 0.0
 
     def _joint_loop(self) -> None:
         period = 1.0 / self.rate

@@ -163,9 +163,10 @@ class Ros2Bridge:
                 log.debug("command rejected: %s", e)
 
     def _on_controller_token(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.DELETE:
-            return
         _, instance = self.keys.parse_alive(str(sample.key_expr))
+        if sample.kind != zenoh.SampleKind.DELETE:
+            self.gate.controller_seen(instance)
+            return
         with self._cmd_lock:
             self._send(self.gate.controller_lost(instance), "stop.controller_lost")
 

@@ -11,6 +11,7 @@ without a bus.
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 
 import numpy as np
 from covgs_shared.messages import JointCommand
@@ -18,6 +19,11 @@ from covgs_shared.messages import JointCommand
 
 class CommandRejected(ValueError):
     pass
+
+
+# Instances whose token went away, remembered so that their late commands stay ignored; ids are
+# unique per controller run, so a bounded memory of the most recent ones is enough.
+LOST_MEMORY = 256
 
 
 class CommandGate:
@@ -37,6 +43,7 @@ class CommandGate:
         self._expiry = 0.0
         self._source = ""
         self._sent: np.ndarray | None = None  # last velocities sent, covgs joint order
+        self._lost: OrderedDict[str, None] = OrderedDict()
         self.estopped = False
 
     @property
@@ -72,6 +79,8 @@ class CommandGate:
         with self._lock:
             if self.estopped:
                 raise CommandRejected("e-stop engaged")
+            if cmd.source and cmd.source in self._lost:
+                raise CommandRejected(f"controller {cmd.source} is gone")
             v = np.zeros(len(self.joint_names))
             v[[self._index[n] for n in names]] = cmd.velocities
             v = self._guard(np.clip(v, -self.max_velocity, self.max_velocity))
@@ -101,10 +110,27 @@ class CommandGate:
             return None
 
     def controller_lost(self, instance: str) -> np.ndarray | None:
+        """Zeros if ``instance`` was in command; its later commands are rejected from now on.
+
+        Zenoh does not deliver a token's deletion after the last data its session sent: on busy
+        cores the controller's last command often arrives after the deletion. Were it applied,
+        the arm would move on for a whole ttl after the controller died.
+        """
         with self._lock:
-            if self._active and instance and instance == self._source:
+            if not instance:
+                return None
+            self._lost[instance] = None
+            self._lost.move_to_end(instance)
+            while len(self._lost) > LOST_MEMORY:
+                self._lost.popitem(last=False)
+            if self._active and instance == self._source:
                 return self._stop()
             return None
+
+    def controller_seen(self, instance: str) -> None:
+        """The token of ``instance`` is (back) up: its commands count again."""
+        with self._lock:
+            self._lost.pop(instance, None)
 
     def estop(self, engaged: bool) -> np.ndarray | None:
         with self._lock:

@@ -222,6 +222,19 @@ def test_gate_stops_when_the_commanding_controller_goes() -> None:
     assert g.tick(1.5) is None
 
 
+def test_gate_ignores_a_lost_controllers_late_command_until_its_token_is_back() -> None:
+    g = gate()
+    g.command(cmd([0.1, 0, 0], ttl=1.0, stamp=1.0, source="c1"), now=1.0)
+    g.controller_lost("c1")
+    # sent before the controller died, delivered after its token's deletion
+    with pytest.raises(CommandRejected, match="c1 is gone"):
+        g.command(cmd([0.1, 0, 0], ttl=1.0, stamp=1.01, source="c1"), now=1.02)
+    assert not g.active
+    assert g.command(cmd([0.2, 0, 0], ttl=1.0, stamp=1.03, source="c2"), now=1.03) is not None
+    g.controller_seen("c1")
+    assert g.command(cmd([0.1, 0, 0], ttl=1.0, stamp=1.04, source="c1"), now=1.04) is not None
+
+
 def test_gate_estop_latches() -> None:
     g = gate()
     g.command(cmd([0.1, 0, 0], ttl=1.0, stamp=1.0), now=1.0)
