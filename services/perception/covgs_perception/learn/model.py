@@ -122,12 +122,18 @@ class ModelConfig:
     # 79.7 -> 84.8%, C's 42.1 -> 49.4%) and the target's part near the nail in learned trials
     # was right more often (README, session 15)
     target_hold: float = 40.0
+    # run time, >= 0 (with target_hold on): the hold waits until the tool's voted part has been
+    # at least this many times target_hold from the target's choice in the episode, i.e. until
+    # the hammer has come near. A tool choice that starts out wrong on the nail would
+    # otherwise hold the target's first, unsettled choice from the third frame on, far from
+    # the nail (6 of D's 10 Table III trials in session 15). 0: hold at once.
+    target_hold_arm: float = 0.0
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
-            "target_vote", "target_hold")
+            "target_vote", "target_hold", "target_hold_arm")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -281,6 +287,8 @@ class TaskModel:
         self._picks: dict[str, list[_Pick | None]] = {}  # camera -> last choice per constraint
         # (camera, constraint) or, voting by part, (camera, constraint, part) -> filter
         self._votes: dict[tuple[str, int] | tuple[str, int, int], VoteFilter] = {}
+        # the target filters whose tool has been far from them this episode (target_hold_arm)
+        self._hold_armed: set[tuple[str, int] | tuple[str, int, int]] = set()
 
     def set_run_time(self, **values: Any) -> None:
         """Change fields of :data:`RUN_TIME` (the pruning sizes, ``stick``...) of a loaded model
@@ -331,6 +339,7 @@ class TaskModel:
         self._previous.clear()
         self._picks.clear()
         self._votes.clear()
+        self._hold_armed.clear()
 
     def _followed(self, feats: Features, camera: str, index: int, kind: str
                   ) -> tuple[np.ndarray, _Pick] | None:
@@ -390,11 +399,16 @@ class TaskModel:
             if vf is None:
                 vf = self._votes[key] = VoteFilter(decay, radius, follow=follow)
             hold = False
+            if flow is None:
+                self._hold_armed.discard(key)
             if len(key) == 3 and key[2] == 1 and self.cfg.target_hold > 0:
                 held = vf.current
-                hold = tool is not None and held is not None and bool(
-                    np.linalg.norm(tool[:, None, :] - held[None, :, :], axis=-1).min()
-                    < self.cfg.target_hold * _px_scale(feats))
+                if tool is not None and held is not None:
+                    gap = float(np.linalg.norm(tool[:, None, :] - held[None, :, :], axis=-1).min())
+                    near = self.cfg.target_hold * _px_scale(feats)
+                    if gap >= self.cfg.target_hold_arm * near:
+                        self._hold_armed.add(key)
+                    hold = gap < near and key in self._hold_armed
             # each sees each frame
             part = vf.update(None if pick is None else pick[nodes], flow, hold=hold)
             if len(key) == 3 and key[2] == 0:

@@ -293,13 +293,14 @@ def test_the_target_hold_keeps_the_targets_choice_while_the_tool_is_near_it() ->
     nail, elsewhere = np.array([300.0, 200.0]), np.array([300.0, 260.0])
     far, near = np.array([100.0, 100.0]), np.array([310.0, 190.0])  # 14 px from the nail
 
-    def targets(hold: float, tool: np.ndarray) -> list[np.ndarray]:
-        """100 frames of the nail picked with the tool far, then 30 of a pick elsewhere with
-        the tool at ``tool``: the target's part sent in those 30."""
+    def targets(hold: float, tool: np.ndarray, arm: float = 0.0,
+                before: np.ndarray = far) -> list[np.ndarray]:
+        """100 frames of the nail picked with the tool at ``before``, then 30 of a pick
+        elsewhere with the tool at ``tool``: the target's part sent in those 30."""
         m = _model(False, stick=0.0)
-        m.set_run_time(vote=0.8, target_vote=0.95, target_hold=hold)
+        m.set_run_time(vote=0.8, target_vote=0.95, target_hold=hold, target_hold_arm=arm)
         for _ in range(100):
-            m._voted(feats, "cam0", 0, np.stack([far, nail]), groups)
+            m._voted(feats, "cam0", 0, np.stack([before, nail]), groups)
         return [m._voted(feats, "cam0", 0, np.stack([tool, elsewhere]), groups)[1]
                 for _ in range(30)]
 
@@ -309,3 +310,9 @@ def test_the_target_hold_keeps_the_targets_choice_while_the_tool_is_near_it() ->
     assert np.array_equal(targets(0.0, near)[-1], elsewhere)
     # a tool that stays far does not hold the target: a lasting new pick takes over
     assert np.array_equal(targets(40.0, far)[-1], elsewhere)
+    # armed: a tool that came from over 2 x 40 px away holds it...
+    assert all(np.array_equal(t, nail) for t in targets(40.0, near, arm=2.0))
+    # ...one that was never that far (a tool choice on the nail from the start) does not
+    assert np.array_equal(targets(40.0, near, arm=2.0, before=near)[-1], elsewhere)
+    # unarmed, it does
+    assert all(np.array_equal(t, nail) for t in targets(40.0, near, before=near))
