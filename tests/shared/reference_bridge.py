@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -20,6 +19,7 @@ import numpy as np
 import zenoh
 from covgs_shared.bus import Node, SessionArgs, add_session_args
 from covgs_shared.messages import CameraInfo, Image, JointCommand, JointState, RobotDescription
+from covgs_shared.procs import StopSignal
 
 FAULTS = ("none", "ignore-ttl", "slow", "bad-describe", "ignore-controller")
 
@@ -142,8 +142,8 @@ def main(argv: list[str]) -> int:
     bridge = ReferenceBridge(SessionArgs.from_namespace(ns), fault=ns.fault)
     bridge.start()
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    # not stop.set() in a handler of our own: that can deadlock (covgs_shared.procs)
+    StopSignal(stop.set)
     while not stop.wait(0.2):
         pass
     bridge.close()

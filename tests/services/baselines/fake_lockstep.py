@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 
@@ -22,6 +21,7 @@ import numpy as np
 import zenoh
 from covgs_shared.bus import Node, SessionArgs, add_session_args
 from covgs_shared.messages import CameraInfo, Image, JointCommand, JointState, RobotDescription
+from covgs_shared.procs import StopSignal
 
 N = 7
 NAMES = [f"j{i}" for i in range(N)]
@@ -110,8 +110,7 @@ def main(argv: list[str]) -> int:
     add_session_args(p)
     ns = p.parse_args(argv)
     plant = Plant(SessionArgs.from_namespace(ns), np.array([float(x) for x in ns.q0.split(",")]), ns.period)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: plant.stop.set())
+    StopSignal(plant.stop.set)  # not set() in a handler: that can deadlock (covgs_shared.procs)
     plant.node.ready("lockstep")
     plant.stop.wait()
     plant.node.close()
