@@ -465,14 +465,14 @@ def _check_stop_ttl(session: zenoh.Session, keys: keys_mod.Keys, d: RobotDescrip
 
 
 def _check_stop_controller(args: SessionArgs, keys: keys_mod.Keys, d: RobotDescription,
-                           js: _Stream, clock: _Clock, opt: CheckOptions) -> CheckResult:
+                           js: _Stream, clock: _Clock, opt: CheckOptions, cid: str
+                           ) -> CheckResult:
     name = "stop.controller_lost"
     pick = _pick_joint(d, js, opt)
     if isinstance(pick, str):
         return CheckResult(name, FAIL, pick)
     j, v = pick
     ttl = min(opt.long_ttl, d.command_ttl_max)
-    cid = f"check-{uuid.uuid4().hex[:8]}"
     # A session of its own, so that closing it is exactly what a crashed controller looks like.
     ctrl = open_session(args)
     try:
@@ -495,6 +495,51 @@ def _check_stop_controller(args: SessionArgs, keys: keys_mod.Keys, d: RobotDescr
     if res.passed:
         res.detail += f"; stopped on {res.data['stopped_on']}"
     return res
+
+
+def _check_late_command(session: zenoh.Session, keys: keys_mod.Keys, d: RobotDescription,
+                        js: _Stream, clock: _Clock, opt: CheckOptions, lost: str,
+                        stopped_on: str | None) -> CheckResult:
+    """Commands from a controller whose token is gone must not move the arm (rule 5).
+
+    Zenoh can deliver a controller's last command after its token's deletion; a bridge that
+    obeys it moves a dead controller's arm for a whole ttl. This sends such commands on
+    purpose, after the bridge has shown (by stopping on it) that it saw the deletion.
+    """
+    name = "stop.late_command"
+    if stopped_on != "liveliness":
+        return CheckResult(name, SKIP, "the bridge does not stop on a controller's token")
+    pick = _pick_joint(d, js, opt)
+    if isinstance(pick, str):
+        return CheckResult(name, FAIL, pick)
+    j, v = pick
+    vel = np.zeros(len(d.joint_names))
+    vel[j] = v
+    ttl = min(opt.long_ttl, d.command_ttl_max)
+    first = js.latest()
+    p0 = float(first[1].positions[j]) if first else 0.0
+    t0 = time.time()
+    seq = 0
+    end = time.monotonic() + max(0.5, 2 * opt.min_motion_time)
+    while time.monotonic() < end:
+        cmd = JointCommand(velocities=vel, ttl=ttl, source=lost, stamp=clock.now(), seq=seq)
+        session.put(keys.cmd_joint_velocity, cmd.encode())
+        seq += 1
+        time.sleep(opt.command_period)
+    time.sleep(opt.margin)
+    moved = [(float(m.velocities[j]), float(m.positions[j]) - p0) for _, m in js.since(t0)
+             if abs(float(m.velocities[j])) > opt.stop_tolerance
+             or abs(float(m.positions[j]) - p0) > 0.005]
+    # stop whatever it does now, so that later checks start from rest
+    stop = JointCommand(velocities=np.zeros(len(d.joint_names)), ttl=ttl,
+                        source=f"check-{uuid.uuid4().hex[:8]}", stamp=clock.now())
+    session.put(keys.cmd_joint_velocity, stop.encode())
+    if moved:
+        dv, dp = moved[-1]
+        time.sleep(opt.margin)
+        return CheckResult(name, FAIL, f"obeyed {seq} commands from {lost} after its token was "
+                           f"deleted ({dv:+.3f} rad/s, {dp:+.4f} rad)")
+    return CheckResult(name, PASS, f"ignored {seq} commands from {lost} after its token went")
 
 
 def _check_malformed(session: zenoh.Session, keys: keys_mod.Keys, js: _Stream,
@@ -586,7 +631,11 @@ def run_checks(args: SessionArgs, robot: str, options: CheckOptions | None = Non
         if "stop_ttl" in groups:
             add(_check_stop_ttl(session, keys, d, js, clock, opt, cid))
         if "stop_controller" in groups:
-            add(_check_stop_controller(args, keys, d, js, clock, opt))
+            lost = f"check-{uuid.uuid4().hex[:8]}"
+            res = _check_stop_controller(args, keys, d, js, clock, opt, lost)
+            add(res)
+            add(_check_late_command(session, keys, d, js, clock, opt, lost,
+                                    res.data.get("stopped_on") if res.passed else None))
         if "malformed" in groups:
             add(_check_malformed(session, keys, js, opt))
         return results

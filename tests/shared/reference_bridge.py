@@ -21,7 +21,7 @@ from covgs_shared.bus import Node, SessionArgs, add_session_args
 from covgs_shared.messages import CameraInfo, Image, JointCommand, JointState, RobotDescription
 from covgs_shared.procs import StopSignal
 
-FAULTS = ("none", "ignore-ttl", "slow", "bad-describe", "ignore-controller")
+FAULTS = ("none", "ignore-ttl", "slow", "bad-describe", "ignore-controller", "obey-late")
 
 JOINTS = ["j1", "j2", "j3"]
 LOWER = np.array([-2.0, -2.0, -2.0])
@@ -92,7 +92,8 @@ class ReferenceBridge:
                 self._lost.discard(instance)
             elif instance:
                 # BRIDGE.md rule 5: a command can arrive after its sender's token is deleted
-                self._lost.add(instance)
+                if self.fault != "obey-late":
+                    self._lost.add(instance)
                 if instance == self._source:
                     self._expiry = 0.0
 

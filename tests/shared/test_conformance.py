@@ -79,7 +79,7 @@ def test_reference_bridge_passes_the_cli_suite(router: RouterHandle, bridge_fact
     assert {r["status"] for r in results.values()} == {"PASS"}
     expected = {"alive", "describe", "joint_state.rate", "joint_state.stamps",
                 "camera.cam0.rate", "camera.cam0.image", "stop.ttl_expiry",
-                "stop.controller_lost", "commands.malformed"}
+                "stop.controller_lost", "stop.late_command", "commands.malformed"}
     assert set(results) == expected
     assert results["joint_state.rate"]["data"]["rate_hz"] >= 80
     ttl = results["stop.ttl_expiry"]["data"]
@@ -132,8 +132,22 @@ def test_strict_liveliness_catches_a_bridge_that_waits_for_ttl(router: RouterHan
     assert lenient["stop.controller_lost"].status == "PASS"
     assert lenient["stop.controller_lost"].data["stopped_on"] == "ttl"
     opt.strict_liveliness = True
+    # a bridge that does not watch tokens cannot be asked about late commands
+    assert lenient["stop.late_command"].status == "SKIP"
     strict = by_name(run_checks(router.args(), "deaf", opt, only=["stop_controller"]))
     assert strict["stop.controller_lost"].status == "FAIL"
+
+
+def test_a_bridge_obeying_a_lost_controllers_late_commands_fails(router: RouterHandle, bridge_factory) -> None:  # type: ignore[no-untyped-def]
+    bridge_factory("late", fault="obey-late")
+    results = by_name(run_checks(router.args(), "late", only=["stop_controller", "malformed"]))
+    # it stops on the token, so the stop check passes; what it does next is the fault
+    assert results["stop.controller_lost"].status == "PASS"
+    assert results["stop.controller_lost"].data["stopped_on"] == "liveliness"
+    assert results["stop.late_command"].status == "FAIL"
+    assert "after its token was deleted" in results["stop.late_command"].detail
+    # the check stopped the arm again: the next check found it at rest, and passed
+    assert results["commands.malformed"].status == "PASS", results["commands.malformed"]
 
 
 def test_no_bridge_fails_fast(router: RouterHandle) -> None:

@@ -438,5 +438,8 @@ def test_ros2_bridge_passes_the_bridge_conformance_suite(router: RouterHandle,
     assert not failed, "\n".join(f"{r.name}: {r.detail}" for r in failed)
     names = {r.name for r in results}
     assert {"stop.ttl_expiry", "stop.controller_lost", "camera.front.image"} <= names
+    # it watches controller tokens, and ignores a lost controller's late commands
+    late = next(r for r in results if r.name == "stop.late_command")
+    assert late.status == "PASS", late
     # the ROS controller only stops because the bridge sent zeros; there were some
     assert any(not np.any(v) for _, v in ros.received())
