@@ -526,7 +526,7 @@ def _check_late_command(session: zenoh.Session, keys: keys_mod.Keys, d: RobotDes
         session.put(keys.cmd_joint_velocity, cmd.encode())
         seq += 1
         time.sleep(opt.command_period)
-    time.sleep(opt.margin)
+    time.sleep(opt.margin)  # a motion that does not happen has no event to wait for
     moved = [(float(m.velocities[j]), float(m.positions[j]) - p0) for _, m in js.since(t0)
              if abs(float(m.velocities[j])) > opt.stop_tolerance
              or abs(float(m.positions[j]) - p0) > 0.005]
@@ -536,7 +536,12 @@ def _check_late_command(session: zenoh.Session, keys: keys_mod.Keys, d: RobotDes
     session.put(keys.cmd_joint_velocity, stop.encode())
     if moved:
         dv, dp = moved[-1]
-        time.sleep(opt.margin)
+        t_stop = time.time()
+        deadline = time.monotonic() + ttl + opt.margin
+        while time.monotonic() < deadline and not any(
+                float(np.max(np.abs(m.velocities))) <= opt.stop_tolerance
+                for _, m in js.since(t_stop + opt.command_period)):
+            time.sleep(opt.command_period)
         return CheckResult(name, FAIL, f"obeyed {seq} commands from {lost} after its token was "
                            f"deleted ({dv:+.3f} rad/s, {dp:+.4f} rad)")
     return CheckResult(name, PASS, f"ignored {seq} commands from {lost} after its token went")
