@@ -112,7 +112,7 @@ class CommandGate:
     def controller_lost(self, instance: str) -> np.ndarray | None:
         """Zeros if ``instance`` was in command; its later commands are rejected from now on.
 
-        Zenoh does not deliver a token's deletion after the last data its session sent: on busy
+        Zenoh does not order a token's deletion after the last data its session sent: on busy
         cores the controller's last command often arrives after the deletion. Were it applied,
         the arm would move on for a whole ttl after the controller died.
         """
