@@ -122,13 +122,20 @@ class Goal:
 class FrameLabels:
     """The demonstration's answer for one frame: feature indices.
 
-    Shapes: tool, target (m,) int; tool_lines, target_lines (L, 2) int, sorted within a row.
+    ``tool_line_nodes`` are the tool's features that end on the goal axis, paired or not:
+    the candidates for the ends of the tool's line. A line label needs two of them that end
+    parallel to the axis, and a head with few trackable corners (hammer A) rarely has two;
+    on their own they still tell the line role's node scorer where the head is.
+
+    Shapes: tool, target, tool_line_nodes (m,) int; tool_lines, target_lines (L, 2) int,
+    sorted within a row.
     """
 
     tool: np.ndarray
     target: np.ndarray
     tool_lines: np.ndarray
     target_lines: np.ndarray
+    tool_line_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def _movers_static(v: PreparedVideo, t: int, cfg: MiningConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -317,7 +324,8 @@ def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
                  cfg: MiningConfig | None = None) -> FrameLabels:
     """The features of frame ``t`` that the demonstration says are the task's (module doc):
     PP target = static features at ``g``; PP tool = the movers that end nearest ``g``; LL tool
-    = pairs of movers that end on the goal axis on the tool side, parallel to it; LL target =
+    = pairs of movers that end on the goal axis on the tool side, parallel to it (the movers
+    themselves: ``tool_line_nodes``); LL target =
     pairs of static features on the axis on the target side (the first one at ``g``), parallel
     to it (``target_parallel``). With ``tool_min_speed`` the tool's features (PP and LL) are
     only those moving at least that fast in frame ``t``: the demonstrations' still moments
@@ -358,4 +366,4 @@ def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
         cos = np.abs(d @ u) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
         gl = gl[cos >= np.cos(np.radians(cfg.parallel_deg))]
     return FrameLabels(np.sort(tool).astype(np.int64), np.sort(target).astype(np.int64),
-                       tl, gl)
+                       tl, gl, np.sort(on_tool).astype(np.int64))

@@ -150,6 +150,10 @@ class TrainConfig:
     label_axis_len_px: float = 60.0  # agreement: how far up the goal axis the LL tool labels
     # reach (MiningConfig.axis_len_px, given for 640 x 480): about a head's length. With 120,
     # A's tool-line labels were 36% right and C's 62%; with 60, 96% and 93% (README)
+    label_line_nodes: bool = False  # agreement: the line role's node scorer also learns from
+    # the tool's features that end on the goal axis unpaired (FrameLabels.tool_line_nodes):
+    # on the demonstrations' truth, frames with such labels A 3.8 -> 35%, C 43 -> 73%, 82% and
+    # 97% of them on the head (README)
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
@@ -282,6 +286,7 @@ class _Pool:
     goals: dict[str, mining.Goal] = field(default_factory=dict)  # agreement targets only
     min_line_length: float = 12.0
     mining_cfg: mining.MiningConfig = field(default_factory=mining.MiningConfig)
+    line_nodes: bool = False  # keep the labels' tool_line_nodes (TrainConfig.label_line_nodes)
     _labels: dict[tuple[int, int], mining.FrameLabels] = field(default_factory=dict)
 
     def labels(self, ref: _FrameRef) -> mining.FrameLabels | None:
@@ -291,8 +296,10 @@ class _Pool:
             return None
         key = (ref.video, ref.t)
         if key not in self._labels:
-            self._labels[key] = mining.frame_labels(v, ref.t, goal, self.min_line_length,
-                                                    self.mining_cfg)
+            lab = mining.frame_labels(v, ref.t, goal, self.min_line_length, self.mining_cfg)
+            if not self.line_nodes:
+                lab = dataclasses.replace(lab, tool_line_nodes=np.zeros(0, np.int64))
+            self._labels[key] = lab
         return self._labels[key]
 
     def __post_init__(self) -> None:
@@ -354,7 +361,8 @@ def _subsample(v: data.PreparedVideo, t: int, labels: mining.FrameLabels | None,
         return None, labels
     must = np.zeros(c, bool)
     if labels is not None:
-        for a in (labels.tool, labels.target, labels.tool_lines, labels.target_lines):
+        for a in (labels.tool, labels.target, labels.tool_lines, labels.target_lines,
+                  labels.tool_line_nodes):
             must[np.asarray(a, np.int64).reshape(-1)] = True
     rest = np.where(~must)[0]
     extra = rng.choice(rest, max(0, min(len(rest), n - int(must.sum()))), replace=False)
@@ -365,7 +373,8 @@ def _subsample(v: data.PreparedVideo, t: int, labels: mining.FrameLabels | None,
     where[keep] = np.arange(len(keep))
     return keep, mining.FrameLabels(where[labels.tool], where[labels.target],
                                     np.sort(where[labels.tool_lines], axis=1),
-                                    np.sort(where[labels.target_lines], axis=1))
+                                    np.sort(where[labels.target_lines], axis=1),
+                                    where[labels.tool_line_nodes])
 
 
 def mine_instances(spec: ConstraintSpec, struct: Any, fr: dict[str, Any], k: int,
@@ -478,19 +487,25 @@ def _with_positives(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns
 
 def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
                  xy: np.ndarray, cand: Candidates, parts: list[np.ndarray],
-                 image: torch.Tensor | None = None) -> list[torch.Tensor]:
+                 image: torch.Tensor | None = None, line_nodes: np.ndarray | None = None
+                 ) -> list[torch.Tensor]:
     """The node scorer over every feature of the frame, and the line scorer over the frame's
-    candidate and positive lines, each towards the demonstration's parts."""
+    candidate and positive lines, each towards the demonstration's parts. ``line_nodes``
+    (m,) are more positives of the tool's line role's node scorer (the features that end on
+    the goal axis, paired or not)."""
     losses = []
     for r, (g, pos) in enumerate(zip(fn.struct.groups, parts, strict=True)):
-        if not len(pos):
+        more = line_nodes if (r == 0 and len(g) == 2 and line_nodes is not None) else None
+        if not len(pos) and (more is None or not len(more)):
             continue
         node_pos = np.zeros(len(xy), bool)
         node_pos[np.unique(pos)] = True
+        if more is not None:
+            node_pos[more] = True
         ce = _multi_positive_ce(ns[:, r], node_pos)
         if ce is not None:
             losses.append(ce)
-        if len(g) == 2:
+        if len(g) == 2 and len(pos):
             assert fn.line_head is not None
             lines = np.unique(np.concatenate([np.sort(cand.inst[:, list(g)], axis=1), pos]),
                               axis=0)
@@ -547,7 +562,8 @@ def _agreement_frame(fn: TaskFunction, fr: dict[str, Any], h0: torch.Tensor, ns:
     part = _multi_positive_ce(cand.part, positive)
     if full is None or part is None:
         return None
-    node = _part_losses(fn, h0, fr["coords"], ns, fr["xy"], cand, parts, fr["image"])
+    node = _part_losses(fn, h0, fr["coords"], ns, fr["xy"], cand, parts, fr["image"],
+                        labels.tool_line_nodes)
     top = int(torch.argmax(b))
     return {"b": b, "z": z, "zbar": objectives.expected_embedding(b, z),
             "full": {"total": full}, "part": {"total": part},
@@ -617,7 +633,8 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
                      f"({g.point[0]:.1f}, {g.point[1]:.1f}) px, axis direction "
                      f"({g.direction[0]:.3f}, {g.direction[1]:.3f})")
     pool = _Pool(videos, until=config.train_until, goals=goals,
-                 min_line_length=config.min_line_length, mining_cfg=mcfg_px)
+                 min_line_length=config.min_line_length, mining_cfg=mcfg_px,
+                 line_nodes=config.label_line_nodes)
     n_obj = len(pool.by_object)
     _log(cb, f"{len(pool.refs)} training frames from {len(videos)} videos, "
              f"objects {sorted(pool.by_object)}; data ready in {time.monotonic() - t_start:.1f}s")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from covgs_perception.learn import data, mining
-from covgs_shared import judge
+from covgs_shared import geometry, judge
 from synth import SynthDataset
 
 
@@ -132,3 +132,29 @@ def test_tool_labels_spread_to_features_moving_with_them(
     assert rate["spread"] >= rate["base"] - 0.1, rate  # as right, nearly, with more of them
     with pytest.raises(ValueError, match="tool_spread_px"):
         mining.MiningConfig(tool_spread_px=-1.0)
+
+
+def test_tool_line_nodes_hold_the_line_ends_and_more_frames(
+        videos: list[data.PreparedVideo]) -> None:
+    goals = mining.find_goals(videos)
+    ds = {i: SynthDataset(h, 3, length=32, seed=i) for i, h in enumerate("AB")}
+    with_lines = with_nodes = 0
+    on_head: list[bool] = []
+    for v in videos:
+        truths = [f.truth for f in ds[v.dataset].frames(v.episode)]
+        K = ds[v.dataset].cameras[0].K
+        for t in range(int(0.8 * v.n_frames)):
+            lab = mining.frame_labels(v, t, goals[v.camera], 12.0)
+            assert set(np.unique(lab.tool_lines).tolist()) <= set(lab.tool_line_nodes.tolist())
+            with_lines += bool(len(lab.tool_lines))
+            with_nodes += bool(len(lab.tool_line_nodes))
+            tr = truths[int(v.frame[t])]
+            a = judge.truth_px(tr, "cam0", "hammer.head_axis.from")
+            b = judge.truth_px(tr, "cam0", "hammer.head_axis.to")
+            r = float(geometry.projected_radius(K, tr.radii["hammer.head_axis"],
+                                                0.5 * (a[2] + b[2]))) + judge.MARGIN_PX
+            d = geometry.point_to_segment_distance(
+                v.xy[t, lab.tool_line_nodes].astype(np.float64), a[:2], b[:2])
+            on_head += (np.asarray(d) <= r).tolist()
+    assert with_nodes > with_lines, (with_nodes, with_lines)  # a lone end counts too
+    assert len(on_head) and np.mean(on_head) >= 0.8, np.mean(on_head) if on_head else None

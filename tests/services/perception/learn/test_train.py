@@ -9,11 +9,13 @@ import pytest
 import torch
 from covgs_perception.learn.evaluate import evaluate_selection
 from covgs_perception.learn.model import load_model
+from covgs_perception.learn.nn import PruneSizes, TaskFunction
 from covgs_perception.learn.train import (
     TrainCallbacks,
     TrainConfig,
     TrainingStopped,
     _clip,
+    _part_losses,
     augment_patches,
     train,
 )
@@ -204,3 +206,25 @@ def test_clip_each_bounds_each_constraints_gradient_on_its_own() -> None:
     assert norm(each[1]) == pytest.approx(small)  # under the bound: its step is its own
     assert np.hypot(norm(joint[0]), norm(joint[1])) == pytest.approx(5.0, rel=1e-4)
     assert norm(joint[1]) < 0.05 * small  # the joint norm shrinks the small one's step too
+
+
+def test_tool_line_nodes_train_the_line_roles_node_scorer_alone() -> None:
+    torch.manual_seed(0)
+    fn = TaskFunction("line_to_line")
+    g = np.random.default_rng(0)
+    n = 12
+    patches = torch.as_tensor(g.integers(0, 255, (n, 16, 16, 3)).astype(np.uint8))
+    bits = torch.as_tensor(g.choice([-1.0, 1.0], (n, 256)).astype(np.float32))
+    xy = g.uniform(0, 320, (n, 2))
+    coords = torch.as_tensor((xy / 160 - 1).astype(np.float32))
+    h0, ns = fn.node_inputs(patches, bits, coords)
+    cand = fn.candidates(h0, coords, ns, xy, PruneSizes(nodes=n, lines=16, min_line_length=1.0))
+    no_tool_lines = [np.zeros((0, 2), np.int64), np.array([[0, 1]], np.int64)]
+    plain = _part_losses(fn, h0, coords, ns, xy, cand, no_tool_lines)
+    more = _part_losses(fn, h0, coords, ns, xy, cand, no_tool_lines,
+                        line_nodes=np.array([3, 5]))
+    assert len(more) == len(plain) + 1  # the tool role's node term, with no tool line at all
+    expected = torch.logsumexp(ns[:, 0], 0) - torch.logsumexp(ns[[3, 5], 0], 0)
+    torch.testing.assert_close(more[0], expected)  # the tool role comes first
+    more[0].backward()  # it reaches the node scorer
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in fn.parameters())
