@@ -150,10 +150,10 @@ class TrainConfig:
     label_axis_len_px: float = 60.0  # agreement: how far up the goal axis the LL tool labels
     # reach (MiningConfig.axis_len_px, given for 640 x 480): about a head's length. With 120,
     # A's tool-line labels were 36% right and C's 62%; with 60, 96% and 93% (README)
-    label_line_nodes: bool = False  # agreement: the line role's node scorer also learns from
-    # the tool's features that end on the goal axis unpaired (FrameLabels.tool_line_nodes):
-    # on the demonstrations' truth, frames with such labels A 3.8 -> 35%, C 43 -> 73%, 82% and
-    # 97% of them on the head (README)
+    label_line_nodes: bool = False  # agreement: in a frame without a tool line, the line
+    # role's node scorer learns from the tool's features that end on the goal axis, unpaired
+    # (FrameLabels.tool_line_nodes). On the demonstrations' truth: frames with a tool-line
+    # label A 3.8 -> 35%, C 43 -> 73%, 82% and 97% of those features on the head (README)
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
@@ -491,11 +491,14 @@ def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: t
                  ) -> list[torch.Tensor]:
     """The node scorer over every feature of the frame, and the line scorer over the frame's
     candidate and positive lines, each towards the demonstration's parts. ``line_nodes``
-    (m,) are more positives of the tool's line role's node scorer (the features that end on
-    the goal axis, paired or not)."""
+    (m,) are the positives of the tool's line role's node scorer in a frame without a tool
+    line (the features that end on the goal axis, unpaired). Where lines exist their ends
+    alone are: all of a textured head's features as positives (hammer B: 51 a frame) spread
+    the scorer's mass off the ends that make the lines, and B's validation LL fell 85 -> 75%."""
     losses = []
     for r, (g, pos) in enumerate(zip(fn.struct.groups, parts, strict=True)):
-        more = line_nodes if (r == 0 and len(g) == 2 and line_nodes is not None) else None
+        more = (line_nodes if r == 0 and len(g) == 2 and line_nodes is not None and not len(pos)
+                else None)
         if not len(pos) and (more is None or not len(more)):
             continue
         node_pos = np.zeros(len(xy), bool)
@@ -751,15 +754,13 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
     curves are the first member's, the final metrics also each member's."""
     import multiprocessing
     import queue
-    import tempfile
     from concurrent.futures import ProcessPoolExecutor
 
     t_start = time.monotonic()
     paths = [str(d) for d in datasets if isinstance(d, str | Path)]
-    own_cache = None
-    if config.cache_dir is None:  # the members share one preparation
-        own_cache = tempfile.TemporaryDirectory(prefix="covgs-prep-")
-    cache = config.cache_dir or (own_cache.name if own_cache else None)
+    # the members share one preparation: the run's cache, else the default one that a single
+    # run uses too (a temporary one prepared the 30 demonstrations anew every run, 2 min)
+    cache = config.cache_dir or str(data.cache_root(None))
     _prepare_in_parallel(paths, dataclasses.replace(config, cache_dir=cache), cb)
     base = dataclasses.replace(config, ensemble=1, cache_dir=cache, prep_workers=1)
     m = config.ensemble
@@ -781,56 +782,52 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
         if cb and cb.on_progress:  # the members' mean step, of config.steps
             cb.on_progress(sum(done) // m, config.steps)
 
-    try:
-        if len(paths) != len(datasets) or config.ensemble_workers < 2:
-            # in this process, one member after the other (open dataset objects cannot be
-            # handed to other processes)
-            member_metrics = []
-            for i in range(m):
-                mcb = TrainCallbacks(
-                    on_progress=functools.partial(_member_progress, progress, i),
-                    on_metric=cb.on_metric if cb and i == 0 else None,
-                    on_log=functools.partial(_member_log, cb, i),
-                    should_stop=cb.should_stop if cb else None)
-                member_metrics.append(train(dataclasses.replace(base, seed=config.seed + i),
-                                            datasets, _member_out(out, i), mcb, member_ckpt(i),
-                                            resume).metrics)
-                progress(i, config.steps)  # (a member resumed when already done reports none)
-            return _merge_members(config, out, member_metrics, cb, t_start)
-        with ctx.Manager() as mgr, ProcessPoolExecutor(min(m, config.ensemble_workers),
-                                                       mp_context=ctx) as ex:
-            events, stop = mgr.Queue(), mgr.Event()
-            futs = [ex.submit(_train_member, dataclasses.replace(base, seed=config.seed + i)
-                              .to_dict(), paths, str(_member_out(out, i)), member_ckpt(i),
-                              resume, i, events, stop)
-                    for i in range(m)]
-            while True:
-                finished = all(f.done() for f in futs)
-                if cb and cb.should_stop and cb.should_stop():
-                    stop.set()
-                try:
-                    while True:
-                        i, kind, payload = events.get_nowait()
-                        if kind == "progress":
-                            progress(i, payload[0])
-                        elif kind == "metric" and i == 0 and cb and cb.on_metric:
-                            cb.on_metric(*payload)
-                        elif kind == "log":
-                            _member_log(cb, i, payload[0])
-                except queue.Empty:
-                    pass
-                if finished:
-                    break
-                time.sleep(0.2)
-            stopped = [f for f in futs if isinstance(f.exception(), TrainingStopped)]
-            if stopped:
-                raise TrainingStopped(f"stopped ({len(stopped)} of {m} members)")
-            member_metrics = [f.result() for f in futs]
-            for i in range(m):  # a member resumed when already done reports no progress
-                progress(i, config.steps)
-    finally:
-        if own_cache is not None:
-            own_cache.cleanup()
+    if len(paths) != len(datasets) or config.ensemble_workers < 2:
+        # in this process, one member after the other (open dataset objects cannot be
+        # handed to other processes)
+        member_metrics = []
+        for i in range(m):
+            mcb = TrainCallbacks(
+                on_progress=functools.partial(_member_progress, progress, i),
+                on_metric=cb.on_metric if cb and i == 0 else None,
+                on_log=functools.partial(_member_log, cb, i),
+                should_stop=cb.should_stop if cb else None)
+            member_metrics.append(train(dataclasses.replace(base, seed=config.seed + i),
+                                        datasets, _member_out(out, i), mcb, member_ckpt(i),
+                                        resume).metrics)
+            progress(i, config.steps)  # (a member resumed when already done reports none)
+        return _merge_members(config, out, member_metrics, cb, t_start)
+    with ctx.Manager() as mgr, ProcessPoolExecutor(min(m, config.ensemble_workers),
+                                                   mp_context=ctx) as ex:
+        events, stop = mgr.Queue(), mgr.Event()
+        futs = [ex.submit(_train_member, dataclasses.replace(base, seed=config.seed + i)
+                          .to_dict(), paths, str(_member_out(out, i)), member_ckpt(i),
+                          resume, i, events, stop)
+                for i in range(m)]
+        while True:
+            finished = all(f.done() for f in futs)
+            if cb and cb.should_stop and cb.should_stop():
+                stop.set()
+            try:
+                while True:
+                    i, kind, payload = events.get_nowait()
+                    if kind == "progress":
+                        progress(i, payload[0])
+                    elif kind == "metric" and i == 0 and cb and cb.on_metric:
+                        cb.on_metric(*payload)
+                    elif kind == "log":
+                        _member_log(cb, i, payload[0])
+            except queue.Empty:
+                pass
+            if finished:
+                break
+            time.sleep(0.2)
+        stopped = [f for f in futs if isinstance(f.exception(), TrainingStopped)]
+        if stopped:
+            raise TrainingStopped(f"stopped ({len(stopped)} of {m} members)")
+        member_metrics = [f.result() for f in futs]
+        for i in range(m):  # a member resumed when already done reports no progress
+            progress(i, config.steps)
     return _merge_members(config, out, member_metrics, cb, t_start)
 
 

@@ -208,7 +208,7 @@ def test_clip_each_bounds_each_constraints_gradient_on_its_own() -> None:
     assert norm(joint[1]) < 0.05 * small  # the joint norm shrinks the small one's step too
 
 
-def test_tool_line_nodes_train_the_line_roles_node_scorer_alone() -> None:
+def test_tool_line_nodes_train_the_line_roles_node_scorer_where_no_line_is_labelled() -> None:
     torch.manual_seed(0)
     fn = TaskFunction("line_to_line")
     g = np.random.default_rng(0)
@@ -228,3 +228,20 @@ def test_tool_line_nodes_train_the_line_roles_node_scorer_alone() -> None:
     torch.testing.assert_close(more[0], expected)  # the tool role comes first
     more[0].backward()  # it reaches the node scorer
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in fn.parameters())
+    with_lines = [np.array([[2, 4]], np.int64), no_tool_lines[1]]
+    a = _part_losses(fn, h0, coords, ns, xy, cand, with_lines)
+    b = _part_losses(fn, h0, coords, ns, xy, cand, with_lines, line_nodes=np.array([3, 5]))
+    for x, y in zip(a, b, strict=True):  # where a tool line exists, its ends are the positives
+        torch.testing.assert_close(x, y)
+
+
+def test_an_ensemble_without_a_cache_dir_prepares_into_the_default_cache(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COVGS_CACHE", str(tmp_path / "default"))
+    folders = [write_folder(ds, tmp_path / f"ds{i}") for i, ds in enumerate(_data())]
+    cfg = TrainConfig.from_dict({**SMALL, "steps": 1, "ensemble": 2, "ensemble_workers": 1,
+                                 "prep_workers": 1})
+    train(cfg, folders, tmp_path / "e.pt")
+    # the next run (another job, another seed) finds the demonstrations prepared there
+    names = sorted(p.name for p in (tmp_path / "default").rglob("ep*.npz"))
+    assert names == sorted(2 * [f"ep000{e}_cam0{x}.npz" for e in (0, 1) for x in ("", ".lines")])
