@@ -71,6 +71,7 @@ class TrainResult:
 
 GRID_QUOTA = 4  # keypoints per ORB tile at least (TrainConfig.grid_for)
 TARGETS = ("agreement", "per_frame")
+LINE_NODE_MODES = ("off", "unlined", "always")  # TrainConfig.label_line_nodes
 
 
 @dataclass
@@ -150,10 +151,11 @@ class TrainConfig:
     label_axis_len_px: float = 60.0  # agreement: how far up the goal axis the LL tool labels
     # reach (MiningConfig.axis_len_px, given for 640 x 480): about a head's length. With 120,
     # A's tool-line labels were 36% right and C's 62%; with 60, 96% and 93% (README)
-    label_line_nodes: bool = False  # agreement: in a frame without a tool line, the line
-    # role's node scorer learns from the tool's features that end on the goal axis, unpaired
-    # (FrameLabels.tool_line_nodes). On the demonstrations' truth: frames with a tool-line
-    # label A 3.8 -> 35%, C 43 -> 73%, 82% and 97% of those features on the head (README)
+    label_line_nodes: str = "off"  # agreement: the tool's features that end on the goal
+    # axis, unpaired (FrameLabels.tool_line_nodes), as more positives of the line role's node
+    # scorer: "off", "unlined" (in frames without a tool-line label) or "always". On the
+    # demonstrations' truth, frames with them A 35% (3.8% with a line label), C 73% (43%),
+    # 82% and 97% of them on the head; validation: README
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
@@ -222,6 +224,8 @@ class TrainConfig:
         need(self.label_min_speed >= 0, "label_min_speed", "must be >= 0")
         need(self.label_spread_px >= 0, "label_spread_px", "must be >= 0")
         need(self.label_axis_len_px > 0, "label_axis_len_px", "must be positive")
+        need(self.label_line_nodes in LINE_NODE_MODES, "label_line_nodes",
+             f"must be one of {', '.join(LINE_NODE_MODES)}")
         need(self.mining_scale is None or self.mining_scale > 0, "mining_scale",
              "must be None or positive")
         need(isinstance(self.pos_per_role, int) and self.pos_per_role >= 1, "pos_per_role",
@@ -286,7 +290,7 @@ class _Pool:
     goals: dict[str, mining.Goal] = field(default_factory=dict)  # agreement targets only
     min_line_length: float = 12.0
     mining_cfg: mining.MiningConfig = field(default_factory=mining.MiningConfig)
-    line_nodes: bool = False  # keep the labels' tool_line_nodes (TrainConfig.label_line_nodes)
+    line_nodes: str = "off"  # which tool_line_nodes to keep (TrainConfig.label_line_nodes)
     _labels: dict[tuple[int, int], mining.FrameLabels] = field(default_factory=dict)
 
     def labels(self, ref: _FrameRef) -> mining.FrameLabels | None:
@@ -297,7 +301,7 @@ class _Pool:
         key = (ref.video, ref.t)
         if key not in self._labels:
             lab = mining.frame_labels(v, ref.t, goal, self.min_line_length, self.mining_cfg)
-            if not self.line_nodes:
+            if self.line_nodes == "off" or (self.line_nodes == "unlined" and len(lab.tool_lines)):
                 lab = dataclasses.replace(lab, tool_line_nodes=np.zeros(0, np.int64))
             self._labels[key] = lab
         return self._labels[key]
@@ -491,14 +495,11 @@ def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: t
                  ) -> list[torch.Tensor]:
     """The node scorer over every feature of the frame, and the line scorer over the frame's
     candidate and positive lines, each towards the demonstration's parts. ``line_nodes``
-    (m,) are the positives of the tool's line role's node scorer in a frame without a tool
-    line (the features that end on the goal axis, unpaired). Where lines exist their ends
-    alone are: all of a textured head's features as positives (hammer B: 51 a frame) spread
-    the scorer's mass off the ends that make the lines, and B's validation LL fell 85 -> 75%."""
+    (m,) are more positives of the tool's line role's node scorer (the features that end on
+    the goal axis, unpaired; which frames have them is ``TrainConfig.label_line_nodes``)."""
     losses = []
     for r, (g, pos) in enumerate(zip(fn.struct.groups, parts, strict=True)):
-        more = (line_nodes if r == 0 and len(g) == 2 and line_nodes is not None and not len(pos)
-                else None)
+        more = line_nodes if r == 0 and len(g) == 2 else None
         if not len(pos) and (more is None or not len(more)):
             continue
         node_pos = np.zeros(len(xy), bool)

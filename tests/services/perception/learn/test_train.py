@@ -36,6 +36,8 @@ def test_config_validates_and_names_the_field() -> None:
         TrainConfig(steps=0)
     with pytest.raises(ValueError, match="context"):
         TrainConfig(context=1)
+    with pytest.raises(ValueError, match="label_line_nodes"):
+        TrainConfig(label_line_nodes="sometimes")
     with pytest.raises(ValueError, match="context_pool"):
         TrainConfig(context_pool=3)  # does not divide the 16 px patch
     with pytest.raises(ValueError, match="bogus, nope"):
@@ -138,7 +140,7 @@ def test_an_ensemble_trains_its_members_in_processes_and_resumes(tmp_path: Path,
     single = train(TrainConfig.from_dict({**cfg.to_dict(), "ensemble": 1, "seed": 6}),
                    _data(), tmp_path / "six.pt")
     fns = load_model(seq.model_path)._fns
-    member1 = [p for f in fns for p in f.members[1].parameters()]  # type: ignore[union-attr]
+    member1 = [p for f in fns for p in f.members[1].parameters()]
     for x, y in zip(member1, _weights(single.model_path), strict=True):
         torch.testing.assert_close(x.detach(), y)
 
@@ -208,7 +210,7 @@ def test_clip_each_bounds_each_constraints_gradient_on_its_own() -> None:
     assert norm(joint[1]) < 0.05 * small  # the joint norm shrinks the small one's step too
 
 
-def test_tool_line_nodes_train_the_line_roles_node_scorer_where_no_line_is_labelled() -> None:
+def test_tool_line_nodes_train_the_line_roles_node_scorer() -> None:
     torch.manual_seed(0)
     fn = TaskFunction("line_to_line")
     g = np.random.default_rng(0)
@@ -228,11 +230,6 @@ def test_tool_line_nodes_train_the_line_roles_node_scorer_where_no_line_is_label
     torch.testing.assert_close(more[0], expected)  # the tool role comes first
     more[0].backward()  # it reaches the node scorer
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in fn.parameters())
-    with_lines = [np.array([[2, 4]], np.int64), no_tool_lines[1]]
-    a = _part_losses(fn, h0, coords, ns, xy, cand, with_lines)
-    b = _part_losses(fn, h0, coords, ns, xy, cand, with_lines, line_nodes=np.array([3, 5]))
-    for x, y in zip(a, b, strict=True):  # where a tool line exists, its ends are the positives
-        torch.testing.assert_close(x, y)
 
 
 def test_an_ensemble_without_a_cache_dir_prepares_into_the_default_cache(
@@ -245,3 +242,29 @@ def test_an_ensemble_without_a_cache_dir_prepares_into_the_default_cache(
     # the next run (another job, another seed) finds the demonstrations prepared there
     names = sorted(p.name for p in (tmp_path / "default").rglob("ep*.npz"))
     assert names == sorted(2 * [f"ep000{e}_cam0{x}.npz" for e in (0, 1) for x in ("", ".lines")])
+
+
+def test_label_line_nodes_chooses_the_frames_that_keep_them(cache_dir: str) -> None:
+    from covgs_perception.learn import data, mining
+    from covgs_perception.learn.train import _FrameRef, _Pool
+
+    videos = data.prepare_dataset(data.open_dataset(SynthDataset("A", 2, length=32, seed=0)), 0,
+                                  data.PrepConfig(96, 16, 2, 2, (4, 3)), cache_dir)
+    goals = mining.find_goals(videos)
+    pools = {m: _Pool(videos, goals=goals, line_nodes=m) for m in ("off", "unlined", "always")}
+    lined = unlined = 0
+    for ref in pools["off"].refs:
+        full = mining.frame_labels(videos[ref.video], ref.t, goals["cam0"], 12.0)
+        got = {m: p.labels(_FrameRef(ref.video, ref.t)) for m, p in pools.items()}
+        assert all(g is not None for g in got.values())
+        assert len(got["off"].tool_line_nodes) == 0
+        np.testing.assert_array_equal(got["always"].tool_line_nodes,
+                                      full.tool_line_nodes)
+        if len(full.tool_lines):
+            lined += 1
+            assert len(got["unlined"].tool_line_nodes) == 0
+        elif len(full.tool_line_nodes):
+            unlined += 1
+            np.testing.assert_array_equal(
+                got["unlined"].tool_line_nodes, full.tool_line_nodes)
+    assert lined and unlined, (lined, unlined)  # both kinds of frame were seen
