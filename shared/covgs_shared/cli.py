@@ -32,6 +32,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 EVALS: dict[str, tuple[str, str]] = {
     "selection": ("covgs_perception.learn.evaluate:selection_main", "Acc/ConAcc of selection on videos"),
     "trials": ("covgs_controller.trials:main", "robot trials with random grasps"),
+    "labels": ("covgs_perception.learn.label_report:labels_main",
+               "the demonstrations' training labels against the truth"),
 }
 BENCHES: dict[str, tuple[str, str]] = {
     "sim": ("covgs_sim.bench:main", "camera publication rate of the simulator"),

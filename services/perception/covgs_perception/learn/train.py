@@ -318,6 +318,24 @@ class _Pool:
             raise ValueError("no usable training frames (every frame has fewer than 4 features)")
 
 
+def training_pool(config: TrainConfig, videos: list[data.PreparedVideo]) -> _Pool:
+    """The training frames of prepared demonstration videos and, with ``targets="agreement"``,
+    what the demonstrations agree on (the mining's lengths scaled to the images)."""
+    goals: dict[str, mining.Goal] = {}
+    mcfg_px = mining.MiningConfig()
+    if config.targets == "agreement":
+        f = (config.mining_scale if config.mining_scale is not None
+             else mining.scale_for(videos[0].size))
+        mcfg_px = dataclasses.replace(
+            mining.MiningConfig(tool_spread_px=config.label_spread_px,
+                                axis_len_px=config.label_axis_len_px).scaled(f),
+            tool_min_speed=config.label_min_speed)
+        goals = mining.find_goals(videos, mcfg_px)
+    return _Pool(videos, until=config.train_until, goals=goals,
+                 min_line_length=config.min_line_length, mining_cfg=mcfg_px,
+                 line_nodes=config.label_line_nodes)
+
+
 def _frame_inputs(v: data.PreparedVideo, t: int, keep: np.ndarray | None = None
                   ) -> dict[str, Any]:
     """The model's inputs of kept frame ``t`` (all its features, or those of ``keep``)."""
@@ -622,23 +640,11 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     for i, od in enumerate(opened):
         videos += data.prepare_dataset(od, i, config.prep_config(), config.cache_dir,
                                        log=(cb.on_log if cb else None))
-    goals: dict[str, mining.Goal] = {}
-    mcfg_px = mining.MiningConfig()
-    if config.targets == "agreement":
-        f = (config.mining_scale if config.mining_scale is not None
-             else mining.scale_for(videos[0].size))
-        mcfg_px = dataclasses.replace(
-            mining.MiningConfig(tool_spread_px=config.label_spread_px,
-                                axis_len_px=config.label_axis_len_px).scaled(f),
-            tool_min_speed=config.label_min_speed)
-        goals = mining.find_goals(videos, mcfg_px)
-        for cam, g in goals.items():
-            _log(cb, f"demonstrations agree on camera {cam}: goal point "
-                     f"({g.point[0]:.1f}, {g.point[1]:.1f}) px, axis direction "
-                     f"({g.direction[0]:.3f}, {g.direction[1]:.3f})")
-    pool = _Pool(videos, until=config.train_until, goals=goals,
-                 min_line_length=config.min_line_length, mining_cfg=mcfg_px,
-                 line_nodes=config.label_line_nodes)
+    pool = training_pool(config, videos)
+    for cam, g in pool.goals.items():
+        _log(cb, f"demonstrations agree on camera {cam}: goal point "
+                 f"({g.point[0]:.1f}, {g.point[1]:.1f}) px, axis direction "
+                 f"({g.direction[0]:.3f}, {g.direction[1]:.3f})")
     n_obj = len(pool.by_object)
     _log(cb, f"{len(pool.refs)} training frames from {len(videos)} videos, "
              f"objects {sorted(pool.by_object)}; data ready in {time.monotonic() - t_start:.1f}s")
