@@ -151,11 +151,12 @@ class TrainConfig:
     label_axis_len_px: float = 60.0  # agreement: how far up the goal axis the LL tool labels
     # reach (MiningConfig.axis_len_px, given for 640 x 480): about a head's length. With 120,
     # A's tool-line labels were 36% right and C's 62%; with 60, 96% and 93% (README)
-    label_line_nodes: str = "off"  # agreement: the tool's features that end on the goal
+    label_line_nodes: str = "always"  # agreement: the tool's features that end on the goal
     # axis, unpaired (FrameLabels.tool_line_nodes), as more positives of the line role's node
     # scorer: "off", "unlined" (in frames without a tool-line label) or "always". On the
     # demonstrations' truth, frames with them A 35% (3.8% with a line label), C 73% (43%),
-    # 82% and 97% of them on the head; validation: README
+    # 82% and 97% of them on the head. Validation, two seed pairs against "off": A's LL
+    # 9.6 -> 24.6% and 1.6 -> 9.7%, mean LL over A-C 47.9 -> 47.6% and 39.8 -> 50.2% (README)
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
@@ -290,7 +291,7 @@ class _Pool:
     goals: dict[str, mining.Goal] = field(default_factory=dict)  # agreement targets only
     min_line_length: float = 12.0
     mining_cfg: mining.MiningConfig = field(default_factory=mining.MiningConfig)
-    line_nodes: str = "off"  # which tool_line_nodes to keep (TrainConfig.label_line_nodes)
+    line_nodes: str = "always"  # which tool_line_nodes to keep (TrainConfig.label_line_nodes)
     _labels: dict[tuple[int, int], mining.FrameLabels] = field(default_factory=dict)
 
     def labels(self, ref: _FrameRef) -> mining.FrameLabels | None:
