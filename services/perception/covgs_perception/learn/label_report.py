@@ -30,7 +30,7 @@ from covgs_shared import geometry
 from covgs_shared.judge import MARGIN_PX, line_ok, point_ok, truth_px
 
 from covgs_perception.learn import data
-from covgs_perception.learn.train import TrainConfig, _FrameRef, training_pool
+from covgs_perception.learn.train import TrainConfig, training_pool
 
 KINDS = ("pp_tool", "pp_target", "ll_tool", "ll_tool_nodes", "ll_target")
 
@@ -66,7 +66,7 @@ def label_quality(config: TrainConfig, datasets: list[str | Path]) -> dict[str, 
     count: dict[str, dict[str, list[float]]] = {}
     for ref in pool.refs:
         v = videos[ref.video]
-        lab = pool.labels(_FrameRef(ref.video, ref.t))
+        lab = pool.labels(ref)
         if lab is None:
             continue
         tr, K, cam = truths[ref.video][int(v.frame[ref.t])], Ks[ref.video], v.camera
