@@ -23,7 +23,8 @@ from covgs_shared.task import ConstraintSpec
 MARGIN_PX = 4.0
 ANGLE_DEG = 10.0
 
-__all__ = ["ANGLE_DEG", "MARGIN_PX", "correct", "correct_parts", "line_ok", "point_ok", "truth_px"]
+__all__ = ["ANGLE_DEG", "MARGIN_PX", "correct", "correct_parts", "in_tube", "line_ok", "point_ok",
+           "truth_px"]
 
 
 def truth_px(truth: Truth, cam: str, name: str) -> np.ndarray:
@@ -37,14 +38,22 @@ def point_ok(y: np.ndarray, truth: Truth, cam: str, K: np.ndarray, name: str) ->
     return bool(np.linalg.norm(np.asarray(y, np.float64) - p[:2]) <= r)
 
 
+def in_tube(y: np.ndarray, truth: Truth, cam: str, K: np.ndarray, name: str) -> np.ndarray:
+    """Which of the points ``y`` (n, 2) lie within the projected tube of the truth axis
+    ``name`` (its segment, radius at the axis' mean depth plus ``MARGIN_PX``). -> (n,) bool."""
+    a = truth_px(truth, cam, f"{name}.from")
+    b = truth_px(truth, cam, f"{name}.to")
+    r = float(geometry.projected_radius(K, truth.radii[name], 0.5 * (a[2] + b[2]))) + MARGIN_PX
+    d = geometry.point_to_segment_distance(np.asarray(y, np.float64).reshape(-1, 2), a[:2], b[:2])
+    return np.asarray(d) <= r
+
+
 def line_ok(ya: np.ndarray, yb: np.ndarray, truth: Truth, cam: str, K: np.ndarray,
             name: str) -> bool:
     a = truth_px(truth, cam, f"{name}.from")
     b = truth_px(truth, cam, f"{name}.to")
-    r = float(geometry.projected_radius(K, truth.radii[name], 0.5 * (a[2] + b[2]))) + MARGIN_PX
-    d = geometry.point_to_segment_distance(np.stack([ya, yb]), a[:2], b[:2])
     ang = float(geometry.line_angle_deg(ya, yb, a[:2], b[:2]))
-    return bool((d <= r).all() and ang <= ANGLE_DEG)
+    return bool(in_tube(np.stack([ya, yb]), truth, cam, K, name).all() and ang <= ANGLE_DEG)
 
 
 def correct_parts(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str,

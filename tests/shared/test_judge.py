@@ -49,3 +49,11 @@ def test_the_parts_are_judged_each_on_its_own() -> None:
     target_off[3] = [130, 150]  # the target line leaves the nail's tube
     assert judge.correct_parts(ll, target_off, t, "c", K) == (True, False)
     assert judge.correct_parts(ll, np.full((4, 2), np.nan), t, "c", K) == (False, False)
+
+
+def test_in_tube_is_the_segment_plus_radius_and_margin() -> None:
+    t = _truth()
+    # head axis x = 100, y from 50 to 100; radius 0.01 m at 1 m -> 3 px + 4 margin = 7 px
+    y = np.array([[107, 75], [108, 75], [100, 43], [100, 42], [104, 104]])
+    np.testing.assert_array_equal(judge.in_tube(y, t, "c", K, "hammer.head_axis"),
+                                  [True, False, True, False, True])

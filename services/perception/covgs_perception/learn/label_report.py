@@ -26,19 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from covgs_shared import geometry
-from covgs_shared.judge import MARGIN_PX, line_ok, point_ok, truth_px
+from covgs_shared.judge import in_tube, line_ok, point_ok
 
 from covgs_perception.learn import data
 from covgs_perception.learn.train import TrainConfig, training_pool
 
 KINDS = ("pp_tool", "pp_target", "ll_tool", "ll_tool_nodes", "ll_target")
-
-
-def _in_tube(xy: np.ndarray, truth: Any, cam: str, K: np.ndarray, name: str) -> np.ndarray:
-    a, b = truth_px(truth, cam, f"{name}.from"), truth_px(truth, cam, f"{name}.to")
-    r = float(geometry.projected_radius(K, truth.radii[name], 0.5 * (a[2] + b[2]))) + MARGIN_PX
-    return np.asarray(geometry.point_to_segment_distance(xy, a[:2], b[:2])) <= r
 
 
 def label_quality(config: TrainConfig, datasets: list[str | Path]) -> dict[str, Any]:
@@ -78,8 +71,8 @@ def label_quality(config: TrainConfig, datasets: list[str | Path]) -> dict[str, 
             "pp_target": [point_ok(xy[i], tr, cam, K, "nail.top") for i in lab.target],
             "ll_tool": [line_ok(xy[i], xy[j], tr, cam, K, "hammer.head_axis")
                         for i, j in lab.tool_lines],
-            "ll_tool_nodes": list(_in_tube(xy[lab.tool_line_nodes], tr, cam, K,
-                                           "hammer.head_axis")),
+            "ll_tool_nodes": list(in_tube(xy[lab.tool_line_nodes], tr, cam, K,
+                                          "hammer.head_axis")),
             "ll_target": [line_ok(xy[i], xy[j], tr, cam, K, "nail.axis")
                           for i, j in lab.target_lines],
         }

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from covgs_perception.learn import data, mining
-from covgs_shared import geometry, judge
+from covgs_shared import judge
 from synth import SynthDataset
 
 
@@ -148,13 +148,7 @@ def test_tool_line_nodes_hold_the_line_ends_and_more_frames(
             assert set(np.unique(lab.tool_lines).tolist()) <= set(lab.tool_line_nodes.tolist())
             with_lines += bool(len(lab.tool_lines))
             with_nodes += bool(len(lab.tool_line_nodes))
-            tr = truths[int(v.frame[t])]
-            a = judge.truth_px(tr, "cam0", "hammer.head_axis.from")
-            b = judge.truth_px(tr, "cam0", "hammer.head_axis.to")
-            r = float(geometry.projected_radius(K, tr.radii["hammer.head_axis"],
-                                                0.5 * (a[2] + b[2]))) + judge.MARGIN_PX
-            d = geometry.point_to_segment_distance(
-                v.xy[t, lab.tool_line_nodes].astype(np.float64), a[:2], b[:2])
-            on_head += (np.asarray(d) <= r).tolist()
+            on_head += judge.in_tube(v.xy[t, lab.tool_line_nodes], truths[int(v.frame[t])],
+                                     "cam0", K, "hammer.head_axis").tolist()
     assert with_nodes > with_lines, (with_nodes, with_lines)  # a lone end counts too
     assert len(on_head) and np.mean(on_head) >= 0.8, np.mean(on_head) if on_head else None
