@@ -11,19 +11,14 @@ without a bus.
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 
 import numpy as np
 from covgs_shared.messages import JointCommand
+from covgs_shared.safety import LostControllers
 
 
 class CommandRejected(ValueError):
     pass
-
-
-# Instances whose token went away, remembered so that their late commands stay ignored; ids are
-# unique per controller run, so a bounded memory of the most recent ones is enough.
-LOST_MEMORY = 256
 
 
 class CommandGate:
@@ -43,7 +38,7 @@ class CommandGate:
         self._expiry = 0.0
         self._source = ""
         self._sent: np.ndarray | None = None  # last velocities sent, covgs joint order
-        self._lost: OrderedDict[str, None] = OrderedDict()
+        self._lost = LostControllers()
         self.estopped = False
 
     @property
@@ -79,7 +74,7 @@ class CommandGate:
         with self._lock:
             if self.estopped:
                 raise CommandRejected("e-stop engaged")
-            if cmd.source and cmd.source in self._lost:
+            if cmd.source in self._lost:
                 raise CommandRejected(f"controller {cmd.source} is gone")
             v = np.zeros(len(self.joint_names))
             v[[self._index[n] for n in names]] = cmd.velocities
@@ -117,20 +112,15 @@ class CommandGate:
         the arm would move on for a whole ttl after the controller died.
         """
         with self._lock:
-            if not instance:
+            if not self._lost.lost(instance):
                 return None
-            self._lost[instance] = None
-            self._lost.move_to_end(instance)
-            while len(self._lost) > LOST_MEMORY:
-                self._lost.popitem(last=False)
             if self._active and instance == self._source:
                 return self._stop()
             return None
 
     def controller_seen(self, instance: str) -> None:
         """The token of ``instance`` is (back) up: its commands count again."""
-        with self._lock:
-            self._lost.pop(instance, None)
+        self._lost.seen(instance)
 
     def estop(self, engaged: bool) -> np.ndarray | None:
         with self._lock:

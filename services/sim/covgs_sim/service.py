@@ -13,7 +13,9 @@ Commands: velocities are scaled down to the speed limits and joints stop at thei
 limits. A command is valid for ``ttl`` seconds from its stamp (realtime; capped at
 ``command_ttl_max``), or for ``min(ttl, period)`` of the step it triggers (lockstep); expired
 means zero. Commands naming unknown joints or carrying non-finite values are counted and
-dropped. An engaged EmergencyStop zeroes the arm and ignores commands until released.
+dropped. An engaged EmergencyStop zeroes the arm and ignores commands until released. A
+controller whose liveliness token goes has its command stopped and its late commands ignored
+until the token is back (BRIDGE.md rule 5).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from covgs_shared.messages import (
     Truth,
 )
 from covgs_shared.procs import StopSignal
+from covgs_shared.safety import LostControllers
 
 from covgs_sim.cameras import load_cameras
 from covgs_sim.demos import default_workers
@@ -57,6 +60,7 @@ class _Command:
     valid_until: float  # wall clock (realtime)
     ttl: float
     valid_from: float = 0.0  # wall clock: the command's stamp (or its arrival)
+    source: str = ""  # the sending controller's instance id
 
 
 def active_seconds(now: float, dt: float, valid_from: float, valid_until: float) -> float:
@@ -110,6 +114,7 @@ class SimService:
         self._stop = threading.Event()
         self._cmd: _Command | None = None
         self._estop = False
+        self._lost = LostControllers()
         self._resets: queue.Queue[tuple[dict[str, Any], Future[Truth]]] = queue.Queue()
         self.frame_id = 0
         self.sim_time = LOCKSTEP_EPOCH
@@ -118,6 +123,8 @@ class SimService:
         self.node.subscribe(k.estop, EmergencyStop, self._on_estop)
         self.node.queryable(k.describe, self._on_describe)
         self.node.queryable(k.sim_reset, self._on_reset)
+        self._token_sub = self.node.session.liveliness().declare_subscriber(
+            k.alive_all("controller"), self._on_controller_token)
 
     # ------------------------------------------------------------------ inputs
 
@@ -149,9 +156,32 @@ class SimService:
             if self._estop:
                 c.inc("cmd_ignored_estop")
                 return
-            self._cmd = _Command(v, start + ttl, ttl, start)
+            if msg.source in self._lost:
+                c.inc("cmd_ignored_lost")
+                return
+            self._cmd = _Command(v, start + ttl, ttl, start, msg.source)
         c.inc("cmd_accepted")
         self._wake.set()
+
+    def _on_controller_token(self, sample: zenoh.Sample) -> None:
+        """A controller's token: gone, its command stops now (realtime) or makes no step
+        (lockstep), and its late commands are ignored until the token is back (BRIDGE.md
+        rule 5: zenoh may deliver its last command after the deletion)."""
+        try:
+            _, instance = self.keys.parse_alive(str(sample.key_expr))
+        except ValueError:
+            self.node.counters.inc("malformed")
+            return
+        if sample.kind != zenoh.SampleKind.DELETE:
+            self._lost.seen(instance)
+            return
+        self._lost.lost(instance)
+        self.node.counters.inc("controllers_lost")
+        with self._lock:
+            if self._cmd is not None and self._cmd.source == instance:
+                self._cmd = None
+                self.node.counters.inc("stop_controller_lost")
+                log.warning("controller %s left: its command is stopped", instance)
 
     def _on_estop(self, msg: EmergencyStop, key: str) -> None:
         with self._lock:

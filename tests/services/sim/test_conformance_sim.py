@@ -28,8 +28,11 @@ def test_sim_passes_the_bridge_conformance_suite(router: RouterHandle) -> None:
         results = run_checks(router.args(), "sim", CheckOptions(service="sim"))
         failed = [f"{r.name}: {r.detail}" for r in results if not r.passed]
         assert not failed, failed
-        names = {r.name for r in results}
-        assert {"describe", "stop.ttl_expiry", "stop.controller_lost"} <= names, names
+        by_name = {r.name: r for r in results}
+        assert {"describe", "stop.ttl_expiry", "stop.controller_lost"} <= set(by_name), by_name
+        # it watches controller tokens: stops on one's loss, ignores its late commands
+        assert by_name["stop.controller_lost"].data["stopped_on"] == "liveliness"
+        assert by_name["stop.late_command"].status == "PASS", by_name["stop.late_command"].detail
     finally:
         sim.terminate()
         try:

@@ -207,6 +207,50 @@ def test_lockstep_clamp_ttl_estop_and_bad_payloads(lockstep: tuple[Bus, Any]) ->
     assert proc.poll() is None
 
 
+def test_lockstep_ignores_a_lost_controllers_late_commands(lockstep: tuple[Bus, Any],
+                                                           router: RouterHandle) -> None:
+    """BRIDGE.md rule 5: zenoh may deliver a controller's last command after its token's
+    deletion; the lockstep sim must not step a frame with it (it would land in the next
+    trial), and the same id counts again once its token is back."""
+    bus, proc = lockstep
+    t0 = bus.reset(3)
+    wait_until(lambda: bus.last_truth_id() >= t0.frame_id, timeout=20, what="reset frame")
+    ctrl = open_session(router.args())
+    token = ctrl.liveliness().declare_token(bus.keys.alive("controller", "c-lost"))
+    with bus.lock:
+        q0 = bus.joints[-1].positions.copy()
+    _command_and_wait(bus, np.full(7, 0.2), source="c-lost")
+    with bus.lock:
+        q1 = bus.joints[-1].positions.copy()
+    assert not np.allclose(q1, q0)  # its commands count while it lives
+    token.undeclare()
+    ctrl.close()
+    wait_until(lambda: bus.status.get("controllers_lost", 0) >= 1, timeout=20,
+               what="the sim sees the token go")
+    for _ in range(3):
+        bus.cmd.put(JointCommand(velocities=np.full(7, 0.2), ttl=1.0, source="c-lost"))
+    wait_until(lambda: bus.status.get("cmd_ignored_lost", 0) >= 3, timeout=20,
+               what="the late commands counted as ignored")
+    with bus.lock:
+        np.testing.assert_array_equal(bus.joints[-1].positions, q1)
+    # back: the same id's commands move the arm again
+    ctrl = open_session(router.args())
+    try:
+        token = ctrl.liveliness().declare_token(bus.keys.alive("controller", "c-lost"))
+
+        def moved() -> bool:
+            bus.cmd.put(JointCommand(velocities=np.full(7, 0.2), ttl=1.0, source="c-lost"))
+            time.sleep(0.2)
+            with bus.lock:
+                return not np.allclose(bus.joints[-1].positions, q1)
+
+        wait_until(moved, timeout=20, what="a command of the controller that came back")
+        token.undeclare()
+    finally:
+        ctrl.close()
+    assert proc.poll() is None
+
+
 def test_realtime_rates_and_ttl(router: RouterHandle) -> None:
     proc = _start_sim(router, "--clock", "realtime", "--width", "80", "--height", "60",
                       "--workers", "0", "--camera-rate", "10")
