@@ -24,6 +24,7 @@ import copy
 import dataclasses
 import functools
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -72,6 +73,7 @@ class TrainResult:
 GRID_QUOTA = 4  # keypoints per ORB tile at least (TrainConfig.grid_for)
 TARGETS = ("agreement", "per_frame")
 LINE_NODE_MODES = ("off", "unlined", "always")  # TrainConfig.label_line_nodes
+LR_SCHEDULES = ("constant", "cosine")  # TrainConfig.lr_schedule
 
 
 @dataclass
@@ -88,6 +90,9 @@ class TrainConfig:
     tau: float = 0.05  # temperature of the orderness comparison
     lr: float = 2e-3
     sim_lr: float = 1e-3
+    lr_schedule: str = "constant"  # "cosine": both learning rates fall along half a cosine to
+    # lr_final of their value at the last step (lr_factor); "constant": as given throughout
+    lr_final: float = 0.05
     weight_decay: float = 1e-5
     batch_frames: int = 8  # order steps: frames per step (pairs of neighbours)
     sim_batch_frames: int = 8  # similarity steps: frames per step, across objects
@@ -225,6 +230,8 @@ class TrainConfig:
         need(self.label_min_speed >= 0, "label_min_speed", "must be >= 0")
         need(self.label_spread_px >= 0, "label_spread_px", "must be >= 0")
         need(self.label_axis_len_px > 0, "label_axis_len_px", "must be positive")
+        need(self.lr_schedule in LR_SCHEDULES, "lr_schedule", f"must be one of {LR_SCHEDULES}")
+        need(0.0 <= self.lr_final <= 1.0, "lr_final", "must be in [0, 1]")
         need(self.label_line_nodes in LINE_NODE_MODES, "label_line_nodes",
              f"must be one of {', '.join(LINE_NODE_MODES)}")
         need(self.mining_scale is None or self.mining_scale > 0, "mining_scale",
@@ -601,6 +608,19 @@ def _agreement_frame(fn: TaskFunction, fr: dict[str, Any], h0: torch.Tensor, ns:
 _NOT_IDENTITY = ("cache_dir", "prep_workers", "ensemble_workers", "threads")
 
 
+def lr_factor(config: TrainConfig, step: int) -> float:
+    """The share of the configured learning rates that step ``step`` (0-based) uses.
+
+    ``cosine``: ``lr_final + (1 - lr_final) (1 + cos(pi s / (S - 1))) / 2`` for step s of S,
+    1 at the first step and ``lr_final`` at the last; a function of the step alone, so a
+    resumed run continues on the same curve.
+    """
+    if config.lr_schedule == "constant" or config.steps < 2:
+        return 1.0
+    x = min(max(step, 0), config.steps - 1) / (config.steps - 1)
+    return config.lr_final + (1.0 - config.lr_final) * 0.5 * (1.0 + math.cos(math.pi * x))
+
+
 def _identity(config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if k not in _NOT_IDENTITY}
 
@@ -700,6 +720,10 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
         if cb and cb.should_stop and cb.should_stop():
             save_ckpt(step)
             raise TrainingStopped(f"stopped at step {step}")
+        f = lr_factor(config, step)
+        for o, base in ((opt, config.lr), (opt_sim, config.sim_lr)):
+            for group in o.param_groups:
+                group["lr"] = base * f
         pos = step % cycle
         if pos < config.n1 or n_obj < 2:
             terms = _order_step(fns, task, pool, config, sizes, ow, rng, opt)

@@ -17,6 +17,7 @@ from covgs_perception.learn.train import (
     _clip,
     _part_losses,
     augment_patches,
+    lr_factor,
     train,
 )
 from synth import SynthDataset, write_folder
@@ -40,6 +41,10 @@ def test_config_validates_and_names_the_field() -> None:
         TrainConfig(label_line_nodes="sometimes")
     with pytest.raises(ValueError, match="context_pool"):
         TrainConfig(context_pool=3)  # does not divide the 16 px patch
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
+    with pytest.raises(ValueError, match="lr_final"):
+        TrainConfig(lr_final=1.5)
     with pytest.raises(ValueError, match="bogus, nope"):
         TrainConfig.from_dict({"bogus": 1, "nope": 2})
     c = TrainConfig.from_dict({"seed": 3, "n1": 7})
@@ -79,6 +84,38 @@ def test_deterministic_stop_and_resume(tmp_path: Path, cache_dir: str) -> None:
         torch.testing.assert_close(x, y)
     info = load_model(c.model_path).info
     assert info["config"]["seed"] == 5 and len(info["datasets"]) == 2 and info["metrics"]
+
+
+def test_the_cosine_schedule_runs_from_one_to_lr_final_on_the_step_alone() -> None:
+    cos = TrainConfig(steps=5, lr_schedule="cosine", lr_final=0.1)
+    # 0.1 + 0.9 (1 + cos(pi s / 4)) / 2 for s = 0..4
+    want = [1.0, 0.1 + 0.45 * (1 + np.sqrt(0.5)), 0.55, 0.1 + 0.45 * (1 - np.sqrt(0.5)), 0.1]
+    np.testing.assert_allclose([lr_factor(cos, s) for s in range(5)], want, atol=1e-12)
+    assert lr_factor(cos, 99) == pytest.approx(0.1)  # past the end: the last value
+    assert lr_factor(TrainConfig(steps=5), 3) == 1.0  # constant (the default)
+    assert lr_factor(TrainConfig(steps=1, lr_schedule="cosine"), 0) == 1.0
+
+
+def test_a_cosine_run_differs_from_a_constant_one_and_resumes_on_its_curve(
+        tmp_path: Path, cache_dir: str) -> None:
+    base = {**SMALL, "steps": 6, "checkpoint_every": 2, "cache_dir": cache_dir, "seed": 5}
+    const = train(TrainConfig.from_dict(base), _data(), tmp_path / "k.pt")
+    cfg = TrainConfig.from_dict({**base, "lr_schedule": "cosine", "lr_final": 0.0})
+    cos = train(cfg, _data(), tmp_path / "c.pt")
+    assert any(not torch.equal(x, y) for x, y in
+               zip(_weights(const.model_path), _weights(cos.model_path), strict=True))
+    calls = {"n": 0}
+
+    def stop() -> bool:
+        calls["n"] += 1
+        return calls["n"] == 4  # stop before step 3 (the checkpoint of step 3 is written then)
+
+    ck = tmp_path / "r.ckpt"
+    with pytest.raises(TrainingStopped):
+        train(cfg, _data(), tmp_path / "r.pt", TrainCallbacks(should_stop=stop), checkpoint=ck)
+    resumed = train(cfg, _data(), tmp_path / "r.pt", checkpoint=ck, resume=True)
+    for x, y in zip(_weights(cos.model_path), _weights(resumed.model_path), strict=True):
+        torch.testing.assert_close(x, y)
 
 
 @pytest.mark.slow
