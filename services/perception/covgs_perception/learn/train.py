@@ -91,7 +91,9 @@ class TrainConfig:
     lr: float = 2e-3
     sim_lr: float = 1e-3
     lr_schedule: str = "constant"  # "cosine": both learning rates fall along half a cosine to
-    # lr_final of their value at the last step (lr_factor); "constant": as given throughout
+    # lr_final of their value at the last step (lr_factor); "constant": as given throughout.
+    # Cosine fit the training labels better (LL top-1 positive 0.60 -> 0.70) and lost on the
+    # validation videos in both seed pairs: mean LL 47.6 -> 41.3% and 50.2 -> 36.1% (README)
     lr_final: float = 0.05
     weight_decay: float = 1e-5
     batch_frames: int = 8  # order steps: frames per step (pairs of neighbours)
