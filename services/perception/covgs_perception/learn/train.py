@@ -74,6 +74,7 @@ GRID_QUOTA = 4  # keypoints per ORB tile at least (TrainConfig.grid_for)
 TARGETS = ("agreement", "per_frame")
 LINE_NODE_MODES = ("off", "unlined", "always")  # TrainConfig.label_line_nodes
 LR_SCHEDULES = ("constant", "cosine")  # TrainConfig.lr_schedule
+WEIGHT_AVERAGES = ("off", "uniform", "ema")  # TrainConfig.weight_average
 
 
 @dataclass
@@ -95,6 +96,12 @@ class TrainConfig:
     # Cosine fit the training labels better (LL top-1 positive 0.60 -> 0.70) and lost on the
     # validation videos in both seed pairs: mean LL 47.6 -> 41.3% and 50.2 -> 36.1% (README)
     lr_final: float = 0.05
+    weight_average: str = "off"  # the model written is the average of its weights over the
+    # steps from average_from on (average_weights): "uniform" their mean (stochastic weight
+    # averaging), "ema" an exponential moving average with average_decay; "off": the last
+    # step's. The training itself is the same either way, so a run compares with its own.
+    average_from: float = 0.5  # share of the steps after which the average starts
+    average_decay: float = 0.98  # "ema": the weight of the average so far at each step
     weight_decay: float = 1e-5
     batch_frames: int = 8  # order steps: frames per step (pairs of neighbours)
     sim_batch_frames: int = 8  # similarity steps: frames per step, across objects
@@ -234,6 +241,10 @@ class TrainConfig:
         need(self.label_axis_len_px > 0, "label_axis_len_px", "must be positive")
         need(self.lr_schedule in LR_SCHEDULES, "lr_schedule", f"must be one of {LR_SCHEDULES}")
         need(0.0 <= self.lr_final <= 1.0, "lr_final", "must be in [0, 1]")
+        need(self.weight_average in WEIGHT_AVERAGES, "weight_average",
+             f"must be one of {', '.join(WEIGHT_AVERAGES)}")
+        need(0.0 <= self.average_from < 1.0, "average_from", "must be in [0, 1)")
+        need(0.0 < self.average_decay < 1.0, "average_decay", "must be in (0, 1)")
         need(self.label_line_nodes in LINE_NODE_MODES, "label_line_nodes",
              f"must be one of {', '.join(LINE_NODE_MODES)}")
         need(self.mining_scale is None or self.mining_scale > 0, "mining_scale",
@@ -623,6 +634,24 @@ def lr_factor(config: TrainConfig, step: int) -> float:
     return config.lr_final + (1.0 - config.lr_final) * 0.5 * (1.0 + math.cos(math.pi * x))
 
 
+def average_weights(config: TrainConfig, fns: torch.nn.Module
+                    ) -> torch.optim.swa_utils.AveragedModel | None:
+    """The running average of ``fns``'s weights that ``weight_average`` asks for (None: off).
+
+    ``uniform``: after n updates, ``theta_bar = (1 / n) sum_i theta_i`` (Izmailov et al.,
+    2018); ``ema``: ``theta_bar <- d theta_bar + (1 - d) theta`` with ``d = average_decay``,
+    starting from the first update's weights. :func:`train` updates it after every step from
+    ``int(average_from * steps)`` on. The functions hold no batch statistics, so the average
+    needs no pass over the data afterwards.
+    """
+    swa = torch.optim.swa_utils
+    if config.weight_average == "off":
+        return None
+    if config.weight_average == "ema":
+        return swa.AveragedModel(fns, multi_avg_fn=swa.get_ema_multi_avg_fn(config.average_decay))
+    return swa.AveragedModel(fns)
+
+
 def _identity(config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if k not in _NOT_IDENTITY}
 
@@ -679,6 +708,8 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     sim_fns = copy.deepcopy(fns)
     opt = torch.optim.Adam(fns.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     opt_sim = torch.optim.Adam(sim_fns.parameters(), lr=config.sim_lr)
+    avg = average_weights(config, fns)
+    avg_from = int(config.average_from * config.steps)
     sizes = PruneSizes(nodes=config.train_nodes, lines=config.train_lines,
                        min_line_length=config.min_line_length,
                        explore_nodes=config.explore_nodes, explore_lines=config.explore_lines)
@@ -695,6 +726,8 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
         sim_fns.load_state_dict(st["sim_fns"])
         opt.load_state_dict(st["opt"])
         opt_sim.load_state_dict(st["opt_sim"])
+        if avg is not None:
+            avg.load_state_dict(st["avg"])
         rng.bit_generator.state = st["rng"]
         torch.set_rng_state(st["torch_rng"])
         history = st["history"]
@@ -708,7 +741,9 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
         tmp = ckpt.with_suffix(ckpt.suffix + ".tmp")
         torch.save({"config": config.to_dict(), "fns": fns.state_dict(),
                     "sim_fns": sim_fns.state_dict(), "opt": opt.state_dict(),
-                    "opt_sim": opt_sim.state_dict(), "rng": rng.bit_generator.state,
+                    "opt_sim": opt_sim.state_dict(),
+                    "avg": None if avg is None else avg.state_dict(),
+                    "rng": rng.bit_generator.state,
                     "torch_rng": torch.get_rng_state(), "history": history, "step": step}, tmp)
         tmp.replace(ckpt)
 
@@ -735,6 +770,8 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
             terms = _sim_step(sim_fns, task, pool, config, sizes, ow, rng, opt_sim)
             if pos == cycle - 1:
                 _blend(fns, sim_fns, config.beta)
+        if avg is not None and step >= avg_from:
+            avg.update_parameters(fns)
         for k, v in terms.items():
             metric(k, v, step)
         if cb and cb.on_progress:
@@ -747,7 +784,8 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
     info = new_info({"config": config.to_dict(), "datasets": [o.hash for o in opened],
                      "dataset_names": [o.name for o in opened], "metrics": metrics,
                      "objects": sorted(pool.by_object)})
-    model = TaskModel(task, mcfg, fns, info)
+    final = fns if avg is None else avg.module
+    model = TaskModel(task, mcfg, final, info)
     model.save(out)
     curves = _write_curves(history, out)
     if ckpt is not None:

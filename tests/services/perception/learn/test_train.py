@@ -45,6 +45,12 @@ def test_config_validates_and_names_the_field() -> None:
         TrainConfig(lr_schedule="step")
     with pytest.raises(ValueError, match="lr_final"):
         TrainConfig(lr_final=1.5)
+    with pytest.raises(ValueError, match="weight_average"):
+        TrainConfig(weight_average="swa")
+    with pytest.raises(ValueError, match="average_from"):
+        TrainConfig(average_from=1.0)
+    with pytest.raises(ValueError, match="average_decay"):
+        TrainConfig(average_decay=1.0)
     with pytest.raises(ValueError, match="bogus, nope"):
         TrainConfig.from_dict({"bogus": 1, "nope": 2})
     c = TrainConfig.from_dict({"seed": 3, "n1": 7})
@@ -116,6 +122,40 @@ def test_a_cosine_run_differs_from_a_constant_one_and_resumes_on_its_curve(
     resumed = train(cfg, _data(), tmp_path / "r.pt", checkpoint=ck, resume=True)
     for x, y in zip(_weights(cos.model_path), _weights(resumed.model_path), strict=True):
         torch.testing.assert_close(x, y)
+
+
+def test_the_averaged_weights_are_the_mean_of_the_steps_they_cover(
+        tmp_path: Path, cache_dir: str) -> None:
+    base = {**SMALL, "checkpoint_every": 2, "cache_dir": cache_dir, "seed": 5}
+
+    def run(name: str, **over: object) -> list[torch.Tensor]:
+        cfg = TrainConfig.from_dict({**base, **over})
+        return _weights(train(cfg, _data(), tmp_path / f"{name}.pt").model_path)
+
+    # a run of s steps ends with the weights of step s - 1 of any longer run: the training
+    # does not depend on its length or on the averaging
+    w3, w4 = run("s3", steps=3), run("s4", steps=4)
+    uniform = run("u", steps=4, weight_average="uniform", average_from=0.5)  # steps 2 and 3
+    ema = run("e", steps=4, weight_average="ema", average_from=0.5, average_decay=0.75)
+    assert any(not torch.allclose(a, b) for a, b in zip(w3, w4, strict=True))
+    for a, b, u, e in zip(w3, w4, uniform, ema, strict=True):
+        torch.testing.assert_close(u, (a + b) / 2)
+        torch.testing.assert_close(e, 0.75 * a + 0.25 * b)
+    calls = {"n": 0}
+
+    def stop() -> bool:
+        calls["n"] += 1
+        return calls["n"] == 4  # stop before step 3, inside the averaged stretch
+
+    cfg = TrainConfig.from_dict({**base, "steps": 4, "weight_average": "uniform",
+                                 "average_from": 0.5})
+    ck = tmp_path / "r.ckpt"
+    with pytest.raises(TrainingStopped):
+        train(cfg, _data(), tmp_path / "r.pt", TrainCallbacks(should_stop=stop), checkpoint=ck)
+    resumed = _weights(train(cfg, _data(), tmp_path / "r.pt", checkpoint=ck,
+                             resume=True).model_path)
+    for u, r in zip(uniform, resumed, strict=True):
+        torch.testing.assert_close(u, r)
 
 
 @pytest.mark.slow
