@@ -100,6 +100,9 @@ class TrainConfig:
     # steps from average_from on (average_weights): "uniform" their mean (stochastic weight
     # averaging), "ema" an exponential moving average with average_decay; "off": the last
     # step's. The training itself is the same either way, so a run compares with its own.
+    # "uniform" from 0.5, validation against the same runs' last weights, seeds 0+1 and 2+3:
+    # A's LL 20.5 -> 8.4% and 23.9 -> 4.2%, mean LL 52.5 -> 47.3% and 50.6 -> 43.3%, PP
+    # within 1 point (README)
     average_from: float = 0.5  # share of the steps after which the average starts
     average_decay: float = 0.98  # "ema": the weight of the average so far at each step
     weight_decay: float = 1e-5
@@ -165,6 +168,11 @@ class TrainConfig:
     label_axis_len_px: float = 60.0  # agreement: how far up the goal axis the LL tool labels
     # reach (MiningConfig.axis_len_px, given for 640 x 480): about a head's length. With 120,
     # A's tool-line labels were 36% right and C's 62%; with 60, 96% and 93% (README)
+    tool_frame_share: float = 0.0  # agreement: this share of each order step's frame pairs is
+    # drawn from the frames with a tool label of any kind (PP tool, LL tool line or its
+    # unpaired ends), an object picked uniformly first (_draw_refs); the rest uniformly from all
+    # frames. Hammer A's tool is labelled in a third of its frames, its tool line in 4%
+    # (README); 0: every pair uniformly from all frames
     label_line_nodes: str = "always"  # agreement: the tool's features that end on the goal
     # axis, unpaired (FrameLabels.tool_line_nodes), as more positives of the line role's node
     # scorer: "off", "unlined" (in frames without a tool-line label) or "always". On the
@@ -237,6 +245,7 @@ class TrainConfig:
         need(isinstance(self.prep_workers, int) and self.prep_workers >= 1, "prep_workers",
              "must be an integer >= 1")
         need(self.label_min_speed >= 0, "label_min_speed", "must be >= 0")
+        need(0.0 <= self.tool_frame_share <= 1.0, "tool_frame_share", "must be in [0, 1]")
         need(self.label_spread_px >= 0, "label_spread_px", "must be >= 0")
         need(self.label_axis_len_px > 0, "label_axis_len_px", "must be positive")
         need(self.lr_schedule in LR_SCHEDULES, "lr_schedule", f"must be one of {LR_SCHEDULES}")
@@ -313,6 +322,7 @@ class _Pool:
     mining_cfg: mining.MiningConfig = field(default_factory=mining.MiningConfig)
     line_nodes: str = "always"  # which tool_line_nodes to keep (TrainConfig.label_line_nodes)
     _labels: dict[tuple[int, int], mining.FrameLabels] = field(default_factory=dict)
+    _tool_refs: dict[str, np.ndarray] | None = None
 
     def labels(self, ref: _FrameRef) -> mining.FrameLabels | None:
         v = self.videos[ref.video]
@@ -326,6 +336,19 @@ class _Pool:
                 lab = dataclasses.replace(lab, tool_line_nodes=np.zeros(0, np.int64))
             self._labels[key] = lab
         return self._labels[key]
+
+    def tool_refs(self) -> dict[str, np.ndarray]:
+        """Per object, the indices into ``refs`` of the frames with a tool label of any kind
+        (objects without any are left out). Labels every frame once, on the first call."""
+        if self._tool_refs is None:
+            out: dict[str, list[int]] = {}
+            for i, ref in enumerate(self.refs):
+                lab = self.labels(ref)
+                if lab is not None and (len(lab.tool) or len(lab.tool_lines)
+                                        or len(lab.tool_line_nodes)):
+                    out.setdefault(self.videos[ref.video].hammer, []).append(i)
+            self._tool_refs = {k: np.asarray(v) for k, v in sorted(out.items())}
+        return self._tool_refs
 
     def __post_init__(self) -> None:
         for vi, v in enumerate(self.videos):
@@ -978,12 +1001,30 @@ def _prepare_in_parallel(datasets: list[Any], config: TrainConfig,
             _log(cb, f"prepared {done}")
 
 
+def _draw_refs(pool: _Pool, config: TrainConfig, rng: np.random.Generator) -> np.ndarray:
+    """An order step's frame pairs: indices into ``pool.refs``, ``batch_frames // 2`` of them.
+
+    ``round(tool_frame_share * n)`` of the n come from :meth:`_Pool.tool_refs`, each from an
+    object drawn uniformly: the frames that teach the tool's side, as often for a hammer
+    whose features are rarely tracked to the end as for one whose are. With a share of 0 the
+    draws are those of a plain uniform batch (the same random stream as before the option).
+    """
+    n = config.batch_frames // 2
+    k = round(config.tool_frame_share * n) if config.targets == "agreement" else 0
+    tool = pool.tool_refs() if k else {}
+    if not tool:
+        k = 0
+    refs = rng.choice(len(pool.refs), n - k, replace=len(pool.refs) < n - k)
+    objects = list(tool)
+    extra = [int(rng.choice(tool[objects[int(rng.integers(len(objects)))]])) for _ in range(k)]
+    return np.concatenate([refs, np.asarray(extra, dtype=refs.dtype)])
+
+
 def _order_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: TrainConfig,
                 sizes: PruneSizes, ow: objectives.OrderWeights, rng: np.random.Generator,
                 opt: torch.optim.Optimizer) -> dict[str, float]:
     fns.train()
-    refs = rng.choice(len(pool.refs), config.batch_frames // 2, replace=len(pool.refs) <
-                      config.batch_frames // 2)
+    refs = _draw_refs(pool, config, rng)
     loss = torch.zeros(())
     acc: dict[str, list[float]] = {}
     for ri in refs:

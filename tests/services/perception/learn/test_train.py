@@ -51,6 +51,8 @@ def test_config_validates_and_names_the_field() -> None:
         TrainConfig(average_from=1.0)
     with pytest.raises(ValueError, match="average_decay"):
         TrainConfig(average_decay=1.0)
+    with pytest.raises(ValueError, match="tool_frame_share"):
+        TrainConfig(tool_frame_share=1.5)
     with pytest.raises(ValueError, match="bogus, nope"):
         TrainConfig.from_dict({"bogus": 1, "nope": 2})
     c = TrainConfig.from_dict({"seed": 3, "n1": 7})
@@ -345,3 +347,41 @@ def test_label_line_nodes_chooses_the_frames_that_keep_them(cache_dir: str) -> N
             np.testing.assert_array_equal(
                 got["unlined"].tool_line_nodes, full.tool_line_nodes)
     assert lined and unlined, (lined, unlined)  # both kinds of frame were seen
+
+
+def test_tool_frame_share_draws_tool_labelled_frames_of_every_object(cache_dir: str) -> None:
+    from covgs_perception.learn import data, mining
+    from covgs_perception.learn.train import _draw_refs, _Pool
+
+    videos: list[data.PreparedVideo] = []
+    for i, h in enumerate("AB"):
+        videos += data.prepare_dataset(
+            data.open_dataset(SynthDataset(h, 2, length=32, seed=i)), i,
+            data.PrepConfig(96, 16, 2, 2, (4, 3)), cache_dir)
+    pool = _Pool(videos, goals=mining.find_goals(videos))
+    tool = pool.tool_refs()
+    assert set(tool) == {"A", "B"}
+    for obj, idx in tool.items():  # exactly the frames of that object with a tool label
+        for i, ref in enumerate(pool.refs):
+            lab = pool.labels(ref)
+            assert lab is not None
+            has = bool(len(lab.tool) or len(lab.tool_lines) or len(lab.tool_line_nodes))
+            mine = videos[ref.video].hammer == obj
+            assert (i in set(idx.tolist())) == (has and mine)
+    assert sum(len(v) for v in tool.values()) < len(pool.refs)  # some frames have none
+
+    # share 0: the draws of a plain uniform batch, from the same random stream
+    cfg = TrainConfig(batch_frames=8)
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    np.testing.assert_array_equal(_draw_refs(pool, cfg, a), b.choice(len(pool.refs), 4, replace=False))
+    # share 1: every pair a tool-labelled frame, each object about as often
+    cfg = TrainConfig(batch_frames=8, tool_frame_share=1.0)
+    rng = np.random.default_rng(0)
+    drawn = np.concatenate([_draw_refs(pool, cfg, rng) for _ in range(200)])
+    labelled = set(np.concatenate(list(tool.values())).tolist())
+    assert len(drawn) == 800 and set(drawn.tolist()) <= labelled
+    share_a = np.isin(drawn, tool["A"]).mean()
+    assert 0.4 < share_a < 0.6, share_a
+    # share 0.5: half of each batch
+    cfg = TrainConfig(batch_frames=8, tool_frame_share=0.5)
+    assert len(_draw_refs(pool, cfg, rng)) == 4
