@@ -172,7 +172,9 @@ class TrainConfig:
     # drawn from the frames with a tool label of any kind (PP tool, LL tool line or its
     # unpaired ends), an object picked uniformly first (_draw_refs); the rest uniformly from all
     # frames. Hammer A's tool is labelled in a third of its frames, its tool line in 4%
-    # (README); 0: every pair uniformly from all frames
+    # (README); 0: every pair uniformly from all frames. With 0.5, validation, seeds 0+1 and
+    # 2+3: mean PP 74.9 -> 70.4% and 71.5 -> 70.9%, LL 52.5 -> 52.7% and 50.6 -> 47.2%, A's LL
+    # 20.5 -> 27.7% and 23.9 -> 8.5%: no gain beyond the seed noise (README)
     label_line_nodes: str = "always"  # agreement: the tool's features that end on the goal
     # axis, unpaired (FrameLabels.tool_line_nodes), as more positives of the line role's node
     # scorer: "off", "unlined" (in frames without a tool-line label) or "always". On the
