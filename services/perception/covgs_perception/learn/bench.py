@@ -39,7 +39,10 @@ def clutter_image(width: int = 640, height: int = 480, seed: int = 0) -> np.ndar
     return img
 
 
-def growth_exponent(ns: list[float], times: list[float]) -> float:
+def growth_exponent(ns: list[float], times: list[float]) -> float | None:
+    """The slope of log time over log N; None with fewer than two distinct N (no slope)."""
+    if len(set(ns)) < 2:
+        return None
     return float(np.polyfit(np.log(ns), np.log(times), 1)[0])
 
 
@@ -126,8 +129,11 @@ def main(argv: list[str] | None = None, prog: str = "covgs bench selection") -> 
     for r in res["rows"]:
         print(f"{r['n']:5d} {r['n_found']:5d} {r['select_ms']:10.2f} {r['fps']:7.1f} "
               f"{r['with_orb_ms']:9.2f} {r['fps_with_orb']:7.1f}")
-    print(f"growth exponent: {res['exponent']:.2f} (selection), "
-          f"{res['exponent_with_orb']:.2f} (with ORB); threads {a.threads}")
+    if res["exponent"] is None:
+        print(f"growth exponent: needs two or more --n; threads {a.threads}")
+    else:
+        print(f"growth exponent: {res['exponent']:.2f} (selection), "
+              f"{res['exponent_with_orb']:.2f} (with ORB); threads {a.threads}")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2))
     return 0
