@@ -28,31 +28,30 @@ SMALL = {"batch_frames": 4, "sim_batch_frames": 4, "max_keypoints": 48, "train_n
          "ensemble": 1}
 
 
-def test_config_validates_and_names_the_field() -> None:
-    with pytest.raises(ValueError, match="beta"):
-        TrainConfig(beta=1.5)
-    with pytest.raises(ValueError, match="batch_frames"):
-        TrainConfig(batch_frames=3)
-    with pytest.raises(ValueError, match="steps"):
-        TrainConfig(steps=0)
-    with pytest.raises(ValueError, match="context"):
-        TrainConfig(context=1)
-    with pytest.raises(ValueError, match="label_line_nodes"):
-        TrainConfig(label_line_nodes="sometimes")
-    with pytest.raises(ValueError, match="context_pool"):
-        TrainConfig(context_pool=3)  # does not divide the 16 px patch
-    with pytest.raises(ValueError, match="lr_schedule"):
-        TrainConfig(lr_schedule="step")
-    with pytest.raises(ValueError, match="lr_final"):
-        TrainConfig(lr_final=1.5)
-    with pytest.raises(ValueError, match="weight_average"):
-        TrainConfig(weight_average="swa")
-    with pytest.raises(ValueError, match="average_from"):
-        TrainConfig(average_from=1.0)
-    with pytest.raises(ValueError, match="average_decay"):
-        TrainConfig(average_decay=1.0)
-    with pytest.raises(ValueError, match="tool_frame_share"):
-        TrainConfig(tool_frame_share=1.5)
+BAD_VALUES = [
+    ("beta", {"beta": 1.5}),
+    ("batch_frames", {"batch_frames": 3}),
+    ("steps", {"steps": 0}),
+    ("context", {"context": 1}),
+    ("label_line_nodes", {"label_line_nodes": "sometimes"}),
+    ("context_pool", {"context_pool": 3}),  # does not divide the 16 px patch
+    ("lr_schedule", {"lr_schedule": "step"}),
+    ("lr_final", {"lr_final": 1.5}),
+    ("weight_average", {"weight_average": "swa"}),
+    ("average_from", {"average_from": 1.0}),
+    ("average_decay", {"average_decay": 1.0}),
+    ("tool_frame_share", {"tool_frame_share": 1.5}),
+]
+
+
+@pytest.mark.parametrize(("field_name", "bad"), BAD_VALUES)
+def test_config_refuses_a_bad_value_and_names_the_field(field_name: str,
+                                                        bad: dict[str, object]) -> None:
+    with pytest.raises(ValueError, match=field_name):
+        TrainConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_config_refuses_unknown_keys_and_round_trips() -> None:
     with pytest.raises(ValueError, match="bogus, nope"):
         TrainConfig.from_dict({"bogus": 1, "nope": 2})
     c = TrainConfig.from_dict({"seed": 3, "n1": 7})
