@@ -431,8 +431,10 @@ class TaskModel:
             image = line_image_tensor(feats.line_image)
         out: list[Selection] = []
         picks: list[_Pick | None] = []
+        # one architecture for every constraint (build_functions): one conversion of the patches
+        images = self._fns[0].prepare_patches(patches) if len(self._fns) else patches
         for ci, (c, fn) in enumerate(zip(self.task.constraints, self._fns, strict=True)):
-            h0, ns = fn.node_inputs(patches, bits, coords, motion)
+            h0, ns = fn.node_inputs(images, bits, coords, motion)
             followed = self._followed(feats, camera, ci, c.kind)
             follow = None if followed is None else followed[0]
             if exhaustive:

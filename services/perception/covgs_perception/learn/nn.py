@@ -39,13 +39,36 @@ def _patch_cnn() -> nn.Sequential:
 def _channels_last(patches: torch.Tensor, pool: int = 1) -> torch.Tensor:
     """(N, P, P, C) uint8 -> (N, C, P / pool, P / pool) float in [-0.5, 0.5], each output pixel
     the mean of a ``pool x pool`` square, stored channels-last: the CPU convolutions run
-    1.2-1.7x faster on that layout than on a strided slice or NCHW (torch's pooling layers
-    are slow on it, hence the reshape)."""
+    1.2-1.7x faster on that layout than on a strided slice or NCHW. The squares are summed
+    as ``pool^2`` strided slices: torch's pooling layers, and a mean over the dimensions of
+    a reshape, take 5-15x longer on this layout."""
     x = patches.float()
     if pool > 1:
         n, h, w, c = x.shape
-        x = x.reshape(n, h // pool, pool, w // pool, pool, c).mean(dim=(2, 4))
+        squares = [x[:, i:h - h % pool:pool, j:w - w % pool:pool]
+                   for i in range(pool) for j in range(pool)]
+        x = squares[0]
+        for sq in squares[1:]:
+            x = x + sq
+        x = x / float(pool * pool)
     return x.contiguous().permute(0, 3, 1, 2) / 255.0 - 0.5
+
+
+@dataclass(frozen=True)
+class PatchImages:
+    """A frame's keypoint patches as the node encoders' CNNs read them (:func:`_channels_last`).
+
+    Every node encoder of a model reads the same patches: a model converts them once and
+    hands this to each constraint's encoder and each ensemble member (the conversion cost
+    as much as a member's CNN).
+
+    Shapes:
+        patch (N, 3, P, P), context (N, 3, P / pool, P / pool) or None, float channels-last
+    """
+
+    patch: torch.Tensor
+    context: torch.Tensor | None
+    context_pool: int
 
 
 class NodeEncoder(nn.Module):
@@ -66,7 +89,8 @@ class NodeEncoder(nn.Module):
 
     Shapes:
         patches (N, P, P, 3) uint8 ((N, P, P, 6) with ``context``: the patch, then the context
-        patch), bits (N, 256), coords (N, 2), motion (N,) -> (N, H)
+        patch) or their :class:`PatchImages`, bits (N, 256), coords (N, 2), motion (N,)
+        -> (N, H)
     """
 
     def __init__(self, hidden: int, use_desc: bool = True, use_coords: bool = True,
@@ -81,18 +105,35 @@ class NodeEncoder(nn.Module):
                  + int(use_motion))
         self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
 
-    def forward(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor,
-                motion: torch.Tensor | None = None) -> torch.Tensor:
+    def prepare(self, patches: torch.Tensor | PatchImages) -> PatchImages:
+        """The uint8 patches as this encoder's CNNs read them; a :class:`PatchImages` is
+        checked and passed on."""
+        if isinstance(patches, PatchImages):
+            if (patches.context is None) != (self.context_cnn is None) or (
+                    patches.context is not None and patches.context_pool != self.context_pool):
+                raise ValueError(f"these patch images were prepared for another node encoder "
+                                 f"(context {patches.context is not None}, pool "
+                                 f"{patches.context_pool}; this one: context "
+                                 f"{self.context_cnn is not None}, pool {self.context_pool})")
+            return patches
         channels = 6 if self.context_cnn is not None else 3
         if patches.shape[-1] != channels:
             raise ValueError(f"this node encoder wants patches with {channels} channels, got "
                              f"{tuple(patches.shape)} (a model with a context patch needs "
                              "features extracted with one, and the other way round)")
-        f = self.cnn(_channels_last(patches[..., :3]))
+        context = (None if self.context_cnn is None
+                   else _channels_last(patches[..., 3:], self.context_pool))
+        return PatchImages(_channels_last(patches[..., :3]), context, self.context_pool)
+
+    def forward(self, patches: torch.Tensor | PatchImages, bits: torch.Tensor,
+                coords: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
+        images = self.prepare(patches)
+        f = self.cnn(images.patch)
         # mean keeps the patch's overall colour, max its strongest local structure
         parts = [f.mean(dim=(2, 3)), f.amax(dim=(2, 3))]
         if self.context_cnn is not None:
-            g = self.context_cnn(_channels_last(patches[..., 3:], self.context_pool))
+            assert images.context is not None
+            g = self.context_cnn(images.context)
             parts += [g.mean(dim=(2, 3)), g.amax(dim=(2, 3))]
         if self.desc is not None:
             parts.append(self.desc(bits))
@@ -250,6 +291,36 @@ def sample_strips(image: torch.Tensor, coords: torch.Tensor, lines: torch.Tensor
     return out[0].permute(1, 2, 0).reshape(len(lines), samples, 3, 3)
 
 
+@dataclass(frozen=True)
+class StripFeatures:
+    """What lies along each line, before any learned weight (:func:`strip_features`).
+
+    Shapes:
+        samples (L, S, 9): per sample the colour on the line, ``|l - r|`` and
+        ``(l + r) / 2 - c``; spread (L, 3): the colour's standard deviation along the line
+    """
+
+    samples: torch.Tensor
+    spread: torch.Tensor
+
+
+def strip_features(image: torch.Tensor, coords: torch.Tensor, lines: torch.Tensor
+                   ) -> StripFeatures:
+    """The line scorer's pixel inputs from :func:`sample_strips`. They hold no weight, so
+    the members of an ensemble share them (sampling and the spread cost more than a
+    member's strip MLP). Each is unchanged by listing a line the other way round.
+
+    Shapes:
+        image (3, H, W), coords (N, 2), lines (L, 2) -> :class:`StripFeatures`
+    """
+    st = sample_strips(image, coords, lines)
+    left, on, right = st[:, :, 0], st[:, :, 1], st[:, :, 2]
+    # the centred sum of squares: torch.std takes 4x longer over this short middle dimension
+    dev = on - on.mean(dim=1, keepdim=True)
+    return StripFeatures(torch.cat([on, (left - right).abs(), (left + right) / 2 - on], -1),
+                         (dev * dev).mean(dim=1).sqrt())
+
+
 class LineScorer(nn.Module):
     """Score of a line primitive {a, b} in each role, symmetric in a and b.
 
@@ -278,20 +349,23 @@ class LineScorer(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(), nn.Linear(hidden, 2))
 
     def forward(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
-                lines: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
+                lines: torch.Tensor, image: torch.Tensor | None = None,
+                strips: StripFeatures | None = None) -> torch.Tensor:
+        """``strips``: :func:`strip_features` of these lines when already computed (else
+        from ``image``)."""
         ha, hb = h0[lines[:, 0]], h0[lines[:, 1]]
         d = coords[lines[:, 1]] - coords[lines[:, 0]]
         length = d.norm(dim=-1, keepdim=True)
         ang = torch.atan2(d[:, 1:], d[:, :1])
         parts = [ha + hb, ha * hb, length, torch.cos(2 * ang), torch.sin(2 * ang)]
         if self.strip is not None:
-            if image is None:
-                raise ValueError("this line scorer reads the line image (line_pixels): pass "
-                                 "the frame's image")
-            st = sample_strips(image, coords, lines)
-            left, on, right = st[:, :, 0], st[:, :, 1], st[:, :, 2]
-            f = self.strip(torch.cat([on, (left - right).abs(), (left + right) / 2 - on], -1))
-            parts += [f.mean(dim=1), f.amax(dim=1), on.std(dim=1, correction=0)]
+            if strips is None:
+                if image is None:
+                    raise ValueError("this line scorer reads the line image (line_pixels): "
+                                     "pass the frame's image")
+                strips = strip_features(image, coords, lines)
+            f = self.strip(strips.samples)
+            parts += [f.mean(dim=1), f.amax(dim=1), strips.spread]
         pair = self.mlp(torch.cat(parts, dim=-1))
         return node_scores[lines[:, 0]] + node_scores[lines[:, 1]] + pair
 
@@ -344,8 +418,14 @@ class TaskFunction(nn.Module):
         self.encoder = GraphEncoder(self.struct, hidden, z_dim, steps)
         self.selector = Selector(z_dim, hidden)
 
-    def node_inputs(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor,
-                    motion: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def prepare_patches(self, patches: torch.Tensor | PatchImages) -> PatchImages:
+        """The patches as the node encoder reads them (:meth:`NodeEncoder.prepare`): a
+        model with several constraints converts a frame's patches once."""
+        return self.nodes.prepare(patches)
+
+    def node_inputs(self, patches: torch.Tensor | PatchImages, bits: torch.Tensor,
+                    coords: torch.Tensor, motion: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> h0 (N, H), node scores (N, 2) (tool role, target role)."""
         h0 = self.nodes(patches, bits, coords, motion)
         return h0, self.node_head(h0)
@@ -486,7 +566,10 @@ class _MeanLineHead(nn.Module):
     def forward(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
                 lines: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
         hs = h0.split(self.hidden, dim=-1)
-        return torch.stack([head(h, coords, node_scores, lines, image)
+        strips = (strip_features(image, coords, lines)
+                  if image is not None and any(getattr(hd, "strip", None) is not None
+                                               for hd in self.heads) else None)
+        return torch.stack([head(h, coords, node_scores, lines, image, strips)
                             for head, h in zip(self.heads, hs, strict=True)]).mean(0)
 
 
@@ -536,9 +619,14 @@ class EnsembleFunction(TaskFunction):
     def member_functions(self) -> list[TaskFunction]:
         return [m for m in self.members if isinstance(m, TaskFunction)]
 
-    def node_inputs(self, patches: torch.Tensor, bits: torch.Tensor, coords: torch.Tensor,
-                    motion: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        outs = [m.node_inputs(patches, bits, coords, motion) for m in self.member_functions()]
+    def prepare_patches(self, patches: torch.Tensor | PatchImages) -> PatchImages:
+        return self.member_functions()[0].prepare_patches(patches)  # one architecture
+
+    def node_inputs(self, patches: torch.Tensor | PatchImages, bits: torch.Tensor,
+                    coords: torch.Tensor, motion: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        images = self.prepare_patches(patches)  # once for all members
+        outs = [m.node_inputs(images, bits, coords, motion) for m in self.member_functions()]
         return (torch.cat([h for h, _ in outs], dim=-1),
                 torch.stack([s for _, s in outs]).mean(0))
 

@@ -9,10 +9,12 @@ import pytest
 import torch
 from covgs_perception.learn.nn import (
     STRIP_SAMPLES,
+    EnsembleFunction,
     PruneSizes,
     TaskFunction,
     _channels_last,
     sample_strips,
+    strip_features,
 )
 
 
@@ -134,6 +136,36 @@ def test_a_pooled_context_patch_is_its_squares_means_scaled_like_a_patch() -> No
     torch.testing.assert_close(x[1, 2, 2, 5], block)
     torch.testing.assert_close(_channels_last(patches)[0, 1, 3, 7],
                                patches[0, 3, 7, 1].float() / 255.0 - 0.5)
+    x4 = _channels_last(patches, 4)
+    assert x4.shape == (3, 3, 4, 4)
+    torch.testing.assert_close(x4[2, 0, 3, 1],
+                               patches[2, 12:16, 4:8, 0].float().mean() / 255.0 - 0.5)
+
+
+def test_an_ensemble_shares_its_inputs_and_scores_as_its_members_on_their_own() -> None:
+    torch.manual_seed(3)
+    members = [TaskFunction("line_to_line", line_pixels=True, context=True, context_pool=2).eval()
+               for _ in range(3)]
+    ens = EnsembleFunction(members)
+    patches, bits, coords, _ = _inputs(10, seed=6)
+    g = np.random.default_rng(7)
+    patches = torch.cat([patches, torch.as_tensor(g.integers(0, 255, (10, 16, 16, 3))
+                                                  .astype(np.uint8))], -1)
+    img = torch.rand(3, 160, 160) - 0.5
+    lines = torch.tensor([[0, 1], [2, 5], [7, 3], [9, 4]])
+    with torch.no_grad():
+        h0, ns = ens.node_inputs(patches, bits, coords)
+        own = [m.node_inputs(patches, bits, coords) for m in members]  # each from the raw patches
+        torch.testing.assert_close(h0, torch.cat([h for h, _ in own], -1))
+        torch.testing.assert_close(ns, torch.stack([s for _, s in own]).mean(0))
+        assert ens.line_head is not None
+        mean = torch.stack([m.line_head(h, coords, s, lines, img) for m, (h, s)
+                            in zip(members, own, strict=True) if m.line_head is not None]).mean(0)
+        torch.testing.assert_close(ens.line_head(h0, coords, ns, lines, img), mean)
+        # patches prepared for one encoder are refused by an encoder of another make
+        prepared = ens.prepare_patches(patches)
+        with pytest.raises(ValueError, match="another node encoder"):
+            TaskFunction("line_to_line", context=True).node_inputs(prepared, bits, coords)
 
 
 def _line_function() -> tuple[TaskFunction, torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray]:
@@ -186,6 +218,12 @@ def test_strips_sample_along_and_beside_a_line() -> None:
     # the line listed the other way: the samples reversed and the sides swapped
     torch.testing.assert_close(st[1], st[0].flip(0).flip(1))
     assert not torch.allclose(st[2, :, 1], st[0, :, 1])  # a line leaving the band
+    # the scorer's inputs: no spread along the band, the population spread off it
+    feats = strip_features(img, coords, torch.tensor([[0, 1], [1, 0], [0, 2]]))
+    assert feats.samples.shape == (3, STRIP_SAMPLES, 9) and feats.spread.shape == (3, 3)
+    torch.testing.assert_close(feats.spread[0], torch.zeros(3))
+    full = sample_strips(img, coords, torch.tensor([[0, 2]]))[0, :, 1]
+    torch.testing.assert_close(feats.spread[2], full.std(dim=0, correction=0))
 
 
 def test_a_line_scorer_that_reads_pixels_is_symmetric_and_needs_the_image() -> None:
