@@ -161,6 +161,18 @@ def _vote_splits(v: PreparedVideo, cfg: MiningConfig, start: float = 0.0,
     return [(t, *_movers_static(v, t, cfg)) for t in range(t0, min(t1, n))]
 
 
+def _smallest(values: np.ndarray, k: int) -> np.ndarray:
+    """``np.argsort(values, kind="stable")[:k]``: the k smallest, ties to the lower index,
+    from a partition (the full sort of a frame's mover-static pairs took most of the
+    goal search)."""
+    if k >= len(values):
+        return np.argsort(values, kind="stable")
+    if k <= 0:
+        return np.zeros(0, np.int64)
+    idx = np.flatnonzero(values <= np.partition(values, k - 1)[k - 1])  # in index order
+    return idx[np.argsort(values[idx], kind="stable")][:k]
+
+
 def find_goals(videos: list[PreparedVideo], cfg: MiningConfig | None = None) -> dict[str, Goal]:
     """The goal point and direction per camera (see the module doc)."""
     cfg = cfg or MiningConfig()
@@ -181,7 +193,7 @@ def find_goals(videos: list[PreparedVideo], cfg: MiningConfig | None = None) -> 
                 d0 = np.linalg.norm(xy[movers][:, None] - xy[static][None], axis=-1)
                 dT = np.linalg.norm(xf[movers][:, None] - xy[static][None], axis=-1)
                 cost = np.log1p(dT / 3.0) - 0.3 * np.log1p(d0 / 3.0)
-                best = np.argsort(cost.ravel(), kind="stable")[:cfg.top_pairs]
+                best = _smallest(cost.ravel(), cfg.top_pairs)
                 p = xy[static[best % len(static)]]
                 c = np.clip((p / cfg.cell_px).astype(int), 0, [gw - 1, gh - 1])
                 seen[c[:, 1], c[:, 0]] = 1

@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -1040,6 +1040,8 @@ def _order_step(fns: torch.nn.ModuleList, task: TaskSpec, pool: _Pool, config: T
             inputs = _frame_inputs(v, t, keep)
             if config.augment_patches:
                 inputs["patches"] = augment_patches(inputs["patches"], rng)
+            # every constraint's encoder reads the frame's patches: converted once
+            inputs["patches"] = cast(TaskFunction, fns[0]).prepare_patches(inputs["patches"])
             pair.append(inputs)
             labs.append(lab)
         for c, fn in zip(task.constraints, fns, strict=True):

@@ -24,6 +24,14 @@ def test_config_validation_names_the_field() -> None:
         mining.MiningConfig(goal_px=0)
 
 
+@pytest.mark.parametrize("n,k", [(0, 3), (1, 1), (40, 0), (40, 7), (40, 40), (1000, 50)])
+def test_the_k_smallest_are_the_stable_sorts_first_k(n: int, k: int) -> None:
+    g = np.random.default_rng(n + k)
+    for values in (g.integers(0, 4, n).astype(float), g.normal(size=n)):  # with and without ties
+        np.testing.assert_array_equal(mining._smallest(values, k),
+                                      np.argsort(values, kind="stable")[:k])
+
+
 def test_goal_is_the_nail_top_and_the_axis_points_up(videos: list[data.PreparedVideo]) -> None:
     goals = mining.find_goals(videos)
     assert set(goals) == {"cam0"}
