@@ -60,8 +60,8 @@ PRESETS = {
                     trials=2, bc_demos=3, bc_epochs=4, trial_size=(320, 240), max_sim_time=15.0,
                     # 15 s of simulated time: the oracle converges in about 8 (3 of them exploring)
                     # a random 320 of a frame's features per step: 1.7x faster, more seed variance;
-                    # one model, not the default ensemble of two: selection and the learned
-                    # trials run 1.5x faster (the run took 15 min 43 s with the ensemble)
+                    # one model, not the default ensemble (four): selection and the learned
+                    # trials run 1.5x faster (with an ensemble of two the run took 15 min 43 s)
                     hyperparameters={"steps": 300, "frame_stride": 4, "train_keypoints": 320,
                                      "ensemble": 1}),
     "full": Preset(demos_per_hammer=10, demo_frames=(60, 180), eval_videos=5, eval_frames=(60, 180),

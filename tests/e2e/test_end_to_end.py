@@ -35,11 +35,12 @@ W, H = 160, 120  # small frames: every process here pays per pixel
 #: with 150 the servoed error ended 0.002 under the error at rest, within its jitter (its
 #: selections are right in none of the trial's frames, at 400 neither: the error it servos is
 #: one the arm moves, not the task's); every second frame of these 30-40 frame demonstrations
-#: (the default 4 leaves too few)
+#: (the default 4 leaves too few); an ensemble of two members, the default's code path in one
+#: round of the trainer's two worker processes (the default four take two)
 TINY = {"steps": 400, "n1": 3, "n2": 1, "batch_frames": 2, "sim_batch_frames": 2,
         "max_keypoints": 32, "hidden": 8, "z_dim": 4, "checkpoint_every": 100, "threads": 1,
         "run_keypoints": 48, "run_nodes": 8, "run_line_nodes": 8, "run_lines": 8,
-        "train_nodes": 8, "train_lines": 8, "explore_nodes": 4, "explore_lines": 4,
+        "train_nodes": 8, "train_lines": 8, "explore_nodes": 4, "explore_lines": 4, "ensemble": 2,
         "frame_stride": 2}
 
 

@@ -16,11 +16,12 @@ from tests.conftest import covgs_cmd
 
 Factory = Callable[..., TrainerProc]
 
-#: a model and a run small enough for a test; the defaults are the real thing
+#: a model and a run small enough for a test; the defaults are the real thing (two members,
+#: not the default four: the ensemble's code path in one round of two worker processes)
 TINY = {"steps": 16, "n1": 3, "n2": 1, "batch_frames": 2, "sim_batch_frames": 2,
         "max_keypoints": 32, "hidden": 8, "z_dim": 4, "checkpoint_every": 2, "threads": 1,
         "run_keypoints": 48, "run_nodes": 8, "run_lines": 8, "train_nodes": 8, "train_lines": 8,
-        "explore_nodes": 4, "explore_lines": 4}
+        "explore_nodes": 4, "explore_lines": 4, "ensemble": 2}
 
 
 @pytest.fixture(scope="module")
