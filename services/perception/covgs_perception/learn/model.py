@@ -35,6 +35,7 @@ followed into this frame by the motion of the features around it.
 from __future__ import annotations
 
 import dataclasses
+import pickle
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
@@ -244,6 +245,12 @@ def ensemble(models: list[TaskModel]) -> TaskModel:
         for i in range(len(first.task.constraints))])
     info = new_info({"members": [m.info.get("model_id") for m in models],
                      "metrics": first.info.get("metrics", {})})
+    if "config" in first.info:
+        info["config"] = first.info["config"]  # the first part's, as the metrics
+    for key in ("datasets", "dataset_names", "objects"):  # what the parts learned from
+        seen = list(dict.fromkeys(x for m in models for x in m.info.get(key, [])))
+        if seen:
+            info[key] = seen
     return TaskModel(first.task, dataclasses.replace(first.cfg), fns, info)
 
 
@@ -499,11 +506,16 @@ class TaskModel:
         """One :class:`ConstraintBlock` per camera per constraint (see the module doc)."""
         return [s.block() for s in self.select_with_z(images, top_p, stamp)]
 
+    @property
+    def n_members(self) -> int:
+        """Ensemble members per constraint (1: a single model)."""
+        return len(_members(self._fns[0])) if self._fns else 0
+
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         constraints = [[c.form, c.tool, c.target] for c in self.task.constraints]
-        members = len(_members(self._fns[0]))
+        members = self.n_members
         blob = {"format": FORMAT, "task": self.task.name, "constraints": constraints,
                 "model_config": vars(self.cfg), "members": members,
                 "state": self.functions.state_dict(), "info": self.info}
@@ -540,7 +552,11 @@ def new_info(extra: dict[str, Any] | None = None) -> dict[str, Any]:
 
 def load_model(path: str | Path) -> TaskModel:
     """A model file written by :func:`covgs_perception.learn.train.train`."""
-    blob = torch.load(Path(path), map_location="cpu", weights_only=True)
+    try:
+        blob = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, EOFError, RuntimeError) as e:  # not a torch file at all
+        raise ValueError(f"{path} is not a covgs task model (torch.load: "
+                         f"{type(e).__name__})") from e
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise ValueError(f"{path} is not a covgs task model ({FORMAT})")
     cfg = ModelConfig(**blob["model_config"])
