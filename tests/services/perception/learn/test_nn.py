@@ -142,10 +142,12 @@ def test_a_pooled_context_patch_is_its_squares_means_scaled_like_a_patch() -> No
                                patches[2, 12:16, 4:8, 0].float().mean() / 255.0 - 0.5)
 
 
-def test_an_ensemble_shares_its_inputs_and_scores_as_its_members_on_their_own() -> None:
+@pytest.mark.parametrize("line_pixels", [True, False])
+def test_an_ensemble_shares_its_inputs_and_scores_as_its_members_on_their_own(
+        line_pixels: bool) -> None:
     torch.manual_seed(3)
-    members = [TaskFunction("line_to_line", line_pixels=True, context=True, context_pool=2).eval()
-               for _ in range(3)]
+    members = [TaskFunction("line_to_line", line_pixels=line_pixels, context=True,
+                            context_pool=2).eval() for _ in range(3)]
     ens = EnsembleFunction(members)
     patches, bits, coords, _ = _inputs(10, seed=6)
     g = np.random.default_rng(7)
