@@ -159,8 +159,8 @@ class TrainConfig:
     # mean (EnsembleFunction): runs differ much from seed to seed, their mean less. Four
     # against two, Table III's grasps: 5 and 4 successes of 40 (sessions 19, 20) against 1,
     # the trial frames' LL choice right on B 57 -> 70-76%. Since session 20 they train in
-    # 12.4 min from an empty cache on 2 cores and select at 27-37 frames per second at
-    # N = 200 with ORB (README)
+    # 12.4 min from an empty cache on 2 cores and select at 23-38 frames per second
+    # (median 30) at N = 200 with ORB (README)
     ensemble_workers: int = 2  # processes that train the members (one thread each)
     label_min_speed: float = 1.0  # agreement: tool labels only where the tool moves this
     # fast (px per 0.1 s in 640 x 480, MiningConfig.tool_min_speed; 0: at any speed). The
