@@ -59,19 +59,22 @@ def make_model(path: str | Path, model_id: str | None = None, seed: int = 0,
                task: str = "hammering", small: bool = True) -> str:
     """Save an untrained task model (the real format and architecture) at ``path``; its id.
 
-    ``small=False`` keeps the default ModelConfig, which costs what a trained model costs.
+    ``small=False`` keeps the default ModelConfig and the default ensemble size, which cost
+    what a trained default model costs.
     """
     import torch
     from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions, new_info
+    from covgs_perception.learn.train import TrainConfig as RealConfig
     from covgs_shared.task import load_task
 
     spec = load_task(task)
     cfg = ModelConfig(**SMALL) if small else ModelConfig()
+    members = 1 if small else RealConfig().ensemble
     torch.manual_seed(seed)
     info = new_info({"untrained": True, "seed": seed})
     if model_id:
         info["model_id"] = model_id
-    TaskModel(spec, cfg, build_functions(spec, cfg), info).save(path)
+    TaskModel(spec, cfg, build_functions(spec, cfg, members), info).save(path)
     return str(info["model_id"])
 
 

@@ -183,11 +183,13 @@ def test_hot_swap_without_gap(start: Start, bus: Bus, models: Models) -> None:
 
 
 def test_newest_frame_set_when_selection_is_slower(start: Start, bus: Bus, models: Models) -> None:
-    path, _ = models["slow"]  # the default model size: ~0.1-0.2 s a frame set here
+    path, _ = models["slow"]  # the default model size: ~40 ms a frame set here
     svc = start("--model", str(path))
     bus.publish_set(0)
     bus.wait_error(0)  # warm
-    pacer = Pacer(bus, rate=50.0, first=1)
+    # sets every 5 ms: several times faster than the model selects (at 50 Hz it kept up with
+    # half of them once the selection got cheaper, so the flood would not stay one)
+    pacer = Pacer(bus, rate=200.0, first=1)
     pacer.start()
     try:
         wait_until(lambda: len(bus.received()) >= 8 and pacer.next_id > 100, timeout=30,
