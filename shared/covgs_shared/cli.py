@@ -4,7 +4,12 @@ only when used, so ``covgs status`` does not pay for importing torch."""
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+#: the exit status of a command whose reader went away (``covgs model info M | head``), as
+#: for a process that SIGPIPE ended: 128 + 13
+EXIT_BROKEN_PIPE = 141
 
 #: subcommand -> ("module:function", one-line help). The function takes (argv, prog).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -71,9 +76,22 @@ def _dispatch(table: dict[str, tuple[str, str]], argv: list[str], prog: str) -> 
         return 2
     try:
         return int(fn(rest, prog=f"{prog} {name}") or 0)
+    except BrokenPipeError:  # the reader stopped reading: nothing went wrong here
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
     except ConnectionError as e:  # no router reachable: a message, not a traceback
         print(f"{prog} {name}: {e}", file=sys.stderr)
         return 1
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that flushing it at exit does not raise again (the
+    Python documentation's recipe for SIGPIPE)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # no file descriptor (a captured stdout)
+        pass
 
 
 def eval_main(argv: list[str], prog: str = "covgs eval") -> int:

@@ -13,8 +13,18 @@ towards. Per hammer, over the training frames of :func:`~covgs_perception.learn.
   ``hammer.head_axis`` or ``nail.axis`` and within 10 degrees of it; a lone line end
   (``tool_line_nodes``) within the tube of ``hammer.head_axis``.
 
-``covgs eval labels --dataset DIR... [--config C] [--set KEY=VALUE]`` prints the table and
-writes it as JSON with ``--json``.
+The labels rest on the features' flow tracks to the video's end (``xy_final``), so the
+report also measures the tracks (``tracks``): of the features within the projected region
+of ``hammer.face_center`` in a training frame, the share tracked to the end
+(``face_tracked``), the share of those that end within that region at the last frame
+(``face_end_right``), and the median offset of their ends from it along the head, towards
+its back (``face_end_along_px``, pixels; positive: the track lagged behind the face). A track
+on a plain head lags along its edges when the head moves along them, as it does on the way
+down to the nail (the aperture problem of Lucas-Kanade): such a face feature ends up the
+head, too far from the goal point to be labelled as the tool's.
+
+``covgs eval labels --dataset DIR... [--config C] [--set KEY=VALUE]`` prints the tables and
+writes them as JSON with ``--json``.
 """
 
 from __future__ import annotations
@@ -26,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from covgs_shared.judge import in_tube, line_ok, point_ok
+from covgs_shared.judge import in_tube, line_ok, point_ok, truth_px
 
 from covgs_perception.learn import data
 from covgs_perception.learn.train import TrainConfig, training_pool
@@ -35,9 +45,10 @@ KINDS = ("pp_tool", "pp_target", "ll_tool", "ll_tool_nodes", "ll_target")
 
 
 def label_quality(config: TrainConfig, datasets: list[str | Path]) -> dict[str, Any]:
-    """``{"hammers": {hammer: {"frames": n, kind: {"frames", "per_frame", "right"}}}}`` over
-    the demonstration datasets' training frames (module doc). Prepares them as training
-    would (the cache is shared with it)."""
+    """``{"hammers": {hammer: {"frames": n, kind: {"frames", "per_frame", "right"}}},
+    "tracks": {hammer: {"face_features", "face_tracked", "face_end_right",
+    "face_end_along_px"}}}`` over the demonstration datasets' training frames (module doc).
+    Prepares them as training would (the cache is shared with it)."""
     opened = [data.open_dataset(d) for d in datasets]
     videos: list[data.PreparedVideo] = []
     truths: list[list[Any]] = []
@@ -57,12 +68,15 @@ def label_quality(config: TrainConfig, datasets: list[str | Path]) -> dict[str, 
         raise ValueError("no demonstration videos in the datasets")
     pool = training_pool(config, videos)
     count: dict[str, dict[str, list[float]]] = {}
+    faces: dict[str, list[tuple[bool, bool, float]]] = {}
     for ref in pool.refs:
         v = videos[ref.video]
+        tr, K, cam = truths[ref.video][int(v.frame[ref.t])], Ks[ref.video], v.camera
+        faces.setdefault(v.hammer, []).extend(
+            _face_tracks(v, ref.t, tr, truths[ref.video][int(v.frame[-1])], K))
         lab = pool.labels(ref)
         if lab is None:
             continue
-        tr, K, cam = truths[ref.video][int(v.frame[ref.t])], Ks[ref.video], v.camera
         xy = v.xy[ref.t].astype(np.float64)
         c = count.setdefault(v.hammer, {k: [0, 0, 0] for k in ("frames", *KINDS)})
         c["frames"][0] += 1
@@ -90,7 +104,38 @@ def label_quality(config: TrainConfig, datasets: list[str | Path]) -> dict[str, 
             out[h][k] = {"frames": f / n if n else float("nan"),
                          "per_frame": m / f if f else float("nan"),
                          "right": r / m if m else float("nan")}
-    return {"hammers": out}
+    return {"hammers": out, "tracks": {h: _track_summary(f) for h, f in sorted(faces.items())}}
+
+
+def _face_tracks(v: data.PreparedVideo, t: int, truth: Any, truth_end: Any, K: np.ndarray
+                 ) -> list[tuple[bool, bool, float]]:
+    """(tracked to the end, ends on the face, offset of the end along the head) of each
+    feature of frame ``t`` on the face (module doc)."""
+    n = int(v.count[t])
+    xy, cam = v.xy[t, :n].astype(np.float64), v.camera
+    on = [i for i in range(n) if point_ok(xy[i], truth, cam, K, "hammer.face_center")]
+    face_end = truth_px(truth_end, cam, "hammer.face_center")[:2]
+    ends = [truth_px(truth_end, cam, f"hammer.head_axis.{k}")[:2] - face_end
+            for k in ("from", "to")]
+    back = max(ends, key=lambda d: float(np.linalg.norm(d)))  # the axis' end away from the face
+    up = back / max(float(np.linalg.norm(back)), 1e-9)
+    out = []
+    for i in on:
+        end = v.xy_final[t, i].astype(np.float64)
+        tracked = bool(v.ok_final[t, i])
+        out.append((tracked, tracked and point_ok(end, truth_end, cam, K, "hammer.face_center"),
+                    float((end - face_end) @ up) if tracked else float("nan")))
+    return out
+
+
+def _track_summary(faces: list[tuple[bool, bool, float]]) -> dict[str, float]:
+    a = np.array(faces, np.float64).reshape(-1, 3)
+    tracked = a[:, 0] > 0
+    return {"face_features": int(len(a)),
+            "face_tracked": float(tracked.mean()) if len(a) else float("nan"),
+            "face_end_right": float(a[tracked, 1].mean()) if tracked.any() else float("nan"),
+            "face_end_along_px": float(np.median(a[tracked, 2])) if tracked.any()
+            else float("nan")}
 
 
 def table(report: dict[str, Any]) -> str:
@@ -100,6 +145,11 @@ def table(report: dict[str, Any]) -> str:
         cells = [f"{100 * r[k]['frames']:.1f}% x {r[k]['per_frame']:.1f}, "
                  f"{100 * r[k]['right']:.1f}% right" for k in KINDS]
         rows.append(f"| {h} | {r['frames']} | " + " | ".join(cells) + " |")
+    rows += ["", "| hammer | face features | tracked to the end | of those, ending on the face "
+             "| median end offset up the head |", "|---|---|---|---|---|"]
+    for h, t in report.get("tracks", {}).items():
+        rows.append(f"| {h} | {t['face_features']} | {100 * t['face_tracked']:.1f}% | "
+                    f"{100 * t['face_end_right']:.1f}% | {t['face_end_along_px']:.1f} px |")
     return "\n".join(rows)
 
 

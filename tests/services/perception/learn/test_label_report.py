@@ -56,3 +56,27 @@ def test_the_command_writes_json_and_names_a_bad_field(folders: list[Path], tmp_
     assert set(json.loads(out.read_text())["hammers"]) == {"A", "B"}
     assert labels_main([*base, "--set", "label_line_nodes=maybe"]) == 2
     assert "label_line_nodes" in capsys.readouterr().err
+
+
+def test_the_report_measures_the_face_tracks(folders: list[Path], tmp_path: Path) -> None:
+    cfg = TrainConfig.from_dict({**SMALL, "cache_dir": str(tmp_path / "c")})
+    tracks = label_quality(cfg, [str(f) for f in folders])["tracks"]
+    assert set(tracks) == {"A", "B"}
+    for h, t in tracks.items():
+        assert t["face_features"] > 0, h
+        # the synthetic hammer is textured and moves in the image plane: its face's tracks
+        # mostly hold to the end and end on the face (hammer A of the simulator: 30%, 26 px
+        # up its head)
+        assert t["face_tracked"] > 0.5 and t["face_end_right"] > 0.6, (h, t)
+        assert abs(t["face_end_along_px"]) < 10.0, (h, t)
+
+
+def test_a_lagging_track_shows_as_an_offset_up_the_head() -> None:
+    from covgs_perception.learn.label_report import _track_summary
+
+    s = _track_summary([(True, False, 20.0), (True, True, 1.0), (True, False, 30.0),
+                        (False, False, float("nan"))])
+    assert s["face_features"] == 4
+    assert s["face_tracked"] == pytest.approx(0.75)
+    assert s["face_end_right"] == pytest.approx(1 / 3)
+    assert s["face_end_along_px"] == pytest.approx(20.0)
