@@ -46,10 +46,20 @@ class Image(Message):
     # the source's episode (a sim reset starts a new one): what a consumer keeps from earlier
     # frames (tracks, votes, a Jacobian) says nothing about a frame of another episode
     episode: int = 0
+    # the robot's own body in this image, when the source knows it (a self filter: the
+    # simulator's renderer, or a real robot's model and calibration): np.packbits of the
+    # (height, width) bool mask, row-major, True on the arm and gripper, never on a held tool
+    self_mask: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.encoding not in ENCODINGS:
             raise ValueError(f"encoding must be one of {ENCODINGS}, got {self.encoding!r}")
+        if self.self_mask is not None:
+            self.self_mask = np.asarray(self.self_mask, np.uint8).reshape(-1)
+            n_bytes = (self.width * self.height + 7) // 8
+            if self.self_mask.shape[0] != n_bytes:
+                raise ValueError(f"self_mask must hold {n_bytes} bytes (packed bits of "
+                                 f"{self.height}x{self.width}), got {self.self_mask.shape[0]}")
         self.K = _f64(self.K, (3, 3), "K")
         if self.T_world_cam is not None:
             self.T_world_cam = _f64(self.T_world_cam, (4, 4), "T_world_cam")
@@ -58,6 +68,18 @@ class Image(Message):
             want = (self.height, self.width) if channels == 1 else (self.height, self.width, 3)
             if tuple(self.data.shape) != want:
                 raise ValueError(f"data shape {self.data.shape} != {want} for {self.encoding}")
+
+    @staticmethod
+    def pack_mask(mask: np.ndarray) -> np.ndarray:
+        """(H, W) bool -> the packed bits that ``self_mask`` holds."""
+        return np.packbits(np.asarray(mask, bool).reshape(-1))
+
+    def self_mask_array(self) -> np.ndarray | None:
+        """The robot's own pixels as an (H, W) bool array, or None when not sent."""
+        if self.self_mask is None:
+            return None
+        bits = np.unpackbits(self.self_mask, count=self.width * self.height)
+        return bits.reshape(self.height, self.width).astype(bool)
 
     def rgb(self) -> np.ndarray:
         """The pixels as an HxWx3 uint8 RGB array (decoding jpeg when needed)."""

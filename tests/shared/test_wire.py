@@ -96,3 +96,19 @@ def test_construction_validates_fields():
         m.JointCommand(velocities=np.zeros(3), ttl=0)
     with pytest.raises(ValueError, match="phase"):
         m.ControllerState(phase="RUNNING")
+
+
+def test_an_image_carries_the_robots_self_mask_as_packed_bits():
+    mask = np.zeros((5, 7), bool)
+    mask[1:3, 2:6] = True
+    img = m.Image(camera="c", width=7, height=5, encoding="mono8", data=np.zeros((5, 7), np.uint8),
+                  K=np.eye(3), self_mask=m.Image.pack_mask(mask))
+    back = decode_as(m.Image, encode(img))
+    assert back.self_mask is not None and back.self_mask.nbytes == 5  # 35 bits
+    np.testing.assert_array_equal(back.self_mask_array(), mask)
+    plain = decode_as(m.Image, encode(m.Image(camera="c", width=7, height=5, encoding="mono8",
+                                              data=np.zeros((5, 7), np.uint8), K=np.eye(3))))
+    assert plain.self_mask is None and plain.self_mask_array() is None
+    with pytest.raises(ValueError, match="self_mask"):
+        m.Image(camera="c", width=7, height=5, encoding="mono8", data=np.zeros((5, 7), np.uint8),
+                K=np.eye(3), self_mask=np.zeros(3, np.uint8))

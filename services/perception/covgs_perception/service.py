@@ -39,7 +39,8 @@ class Selector(Protocol):
     info: dict[str, Any]
 
     def select(self, images: dict[str, np.ndarray], top_p: int = 1,
-               stamp: float | None = None) -> list[ConstraintBlock]: ...
+               stamp: float | None = None,
+               self_masks: dict[str, np.ndarray] | None = None) -> list[ConstraintBlock]: ...
 
     # optional: ``reset_motion()``, forget the image history (called when the episode changes)
 
@@ -312,7 +313,10 @@ class PerceptionService:
             self.node.counters.inc("episodes")
         self._episode = fs.episode
         # the stamp gives a motion-aware model the time since the previous frame set
-        blocks = model.select(rgb, top_p=self._top_p, stamp=fs.stamp)
+        masks = {cam: m for cam, img in fs.images.items()
+                 if (m := img.self_mask_array()) is not None}
+        blocks = (model.select(rgb, top_p=self._top_p, stamp=fs.stamp, self_masks=masks)
+                  if masks else model.select(rgb, top_p=self._top_p, stamp=fs.stamp))
         msg = GeometricError(
             task=self.task_name, error=GeometricError.stack(blocks), blocks=blocks,
             image_seq=fs.frame_id, image_stamp=fs.stamp, source="learned", model=model_id(model),

@@ -304,7 +304,8 @@ class Scene:
     def __init__(self, cameras: CameraRig | str | Path | None = None,
                  hammer: str | Path | HammerSpec = "A", seed: int = 0,
                  render_size: tuple[int, int] | None = None, nail: str | Path | None = None,
-                 render_workers: int = 0, vary_demonstrator: bool = False) -> None:
+                 render_workers: int = 0, vary_demonstrator: bool = False,
+                 self_mask: bool = False) -> None:
         rig = cameras if isinstance(cameras, CameraRig) else load_cameras(cameras)
         if render_size is not None:
             rig = rig.resized(int(render_size[0]), int(render_size[1]))
@@ -325,6 +326,10 @@ class Scene:
         self._static_cache: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
         self._colours: dict[str, tuple[float, ...]] = {}  # role -> RGBA set after building
         self.vary_demonstrator = bool(vary_demonstrator)
+        # render the robot's own pixels with each image (self_masks()): what a robot's self
+        # filter knows from its model and calibration, for perception to look past its body
+        self.self_mask = bool(self_mask)
+        self._masks: dict[str, np.ndarray] = {}
         self._build()
         self.joint_names = [p.getJointInfo(self.robot, j, **self._c)[1].decode() for j in self._joints]
         self.lower = np.array([p.getJointInfo(self.robot, j, **self._c)[8] for j in self._joints])
@@ -705,8 +710,15 @@ class Scene:
         return [r for r in self._roles if r in still or r.startswith("prop.")
                 or (self.mode == "human" and r.startswith("gripper."))]
 
-    def _render_camera(self, cam: CameraInfo, flags: int, out: np.ndarray | None = None) -> Any:
-        """RGB of one camera, into ``out`` when given.
+    def _robot_ids(self) -> list[int]:
+        return [b for r, b in self._roles.items() if r == "robot" or r.startswith("gripper.")]
+
+    def _render_camera(self, cam: CameraInfo, flags: int, out: np.ndarray | None = None,
+                       mask_out: np.ndarray | None = None) -> Any:
+        """RGB of one camera, into ``out`` when given; with ``mask_out`` (H, W) bool also
+        which pixels show the robot's own body (arm and gripper; never the tool it holds), as
+        seen in robot mode (in human mode the parked arm is part of the still scene and the
+        mask stays empty).
 
         The tiny renderer's cost grows with the pixels it covers, and the table covers most
         of the picture. So the still part of the scene (table, nail, props) is drawn once per
@@ -733,15 +745,21 @@ class Scene:
         else:
             np.copyto(out, s_rgb)
             rgb = out
+        if mask_out is not None:
+            mask_out[:] = False
         roi = self._moving_roi(cam)
         if roi is None:
             return rgb, None, None  # nothing moving in view
         x0, y0, x1, y1 = roi
         self._park(static)
-        d_rgba, d_depth, _ = self._draw(cam, flags, roi)
+        # the object segmentation costs the tiny renderer nothing measurable (29 vs 28-31 ms)
+        d_rgba, d_depth, seg = self._draw(cam, 0 if mask_out is not None else flags, roi)
         self._unpark(static)
         near = d_depth < s_depth[y0:y1, x0:x1]
         rgb[y0:y1, x0:x1][near] = d_rgba[..., :3][near]
+        if mask_out is not None and self.mode == "robot":
+            body = np.asarray(seg, np.int64).reshape(near.shape)
+            mask_out[y0:y1, x0:x1] = near & np.isin(body, self._robot_ids())
         return rgb, None, None
 
     def _moving_roi(self, cam: CameraInfo) -> tuple[int, int, int, int] | None:
@@ -797,7 +815,21 @@ class Scene:
         """Camera name -> HxWx3 uint8 RGB of the current state (fresh arrays)."""
         if self._pool is not None:
             return {k: v.copy() for k, v in self._pool.render(self.snapshot()).items()}
-        return {c.name: self._render_camera(c, p.ER_NO_SEGMENTATION_MASK)[0] for c in self.rig.cameras}
+        out = {}
+        for c in self.rig.cameras:
+            mask = None
+            if self.self_mask:
+                mask = self._masks[c.name] = np.zeros((c.height, c.width), bool)
+            out[c.name] = self._render_camera(c, p.ER_NO_SEGMENTATION_MASK, mask_out=mask)[0]
+        return out
+
+    def self_masks(self) -> dict[str, np.ndarray]:
+        """Camera name -> (H, W) bool: the robot's own pixels in the last rendered images
+        (:meth:`render`, :meth:`render_views`, :meth:`render_collect`); empty unless the
+        scene was made with ``self_mask``. Views that the next render overwrites."""
+        if self._pool is not None:
+            return self._pool.masks
+        return self._masks
 
     def render_views(self) -> dict[str, np.ndarray]:
         """Like :meth:`render` but the arrays are views of buffers that the next render
@@ -1041,13 +1073,16 @@ def worker_main(address: str, authkey_hex: str) -> None:
     from multiprocessing.connection import Client
 
     conn = Client(address, authkey=bytes.fromhex(authkey_hex))
-    ctor, cams, shm_names = conn.recv()
+    ctor, cams, shm_names, mask_names = conn.recv()
     scene = Scene(cameras=ctor["rig"], hammer=ctor["hammer"], nail=ctor["nail"], render_workers=0,
                   vary_demonstrator=False)  # the parent's snapshots carry its colours
     # the parent owns the segments: keep this process's tracker from unlinking them at exit
     shms = {n: _attach_untracked(s) for n, s in shm_names.items()}
+    mask_shms = {n: _attach_untracked(s) for n, s in mask_names.items() if n in cams}
     bufs = {c.name: np.ndarray((c.height, c.width, 3), np.uint8, buffer=shms[c.name].buf)
             for c in scene.rig.cameras if c.name in cams}
+    masks = {c.name: np.ndarray((c.height, c.width), np.bool_, buffer=mask_shms[c.name].buf)
+             for c in scene.rig.cameras if c.name in mask_shms}
     by_name = {c.name: c for c in scene.rig.cameras}
     conn.send("ready")
     try:
@@ -1057,13 +1092,14 @@ def worker_main(address: str, authkey_hex: str) -> None:
                 break
             scene.apply_snapshot(msg)
             for name in cams:
-                scene._render_camera(by_name[name], p.ER_NO_SEGMENTATION_MASK, out=bufs[name])
+                scene._render_camera(by_name[name], p.ER_NO_SEGMENTATION_MASK, out=bufs[name],
+                                     mask_out=masks.get(name))
             conn.send("done")
     except (EOFError, OSError, KeyboardInterrupt):
         pass
     finally:
-        del bufs
-        for s in shms.values():
+        del bufs, masks
+        for s in [*shms.values(), *mask_shms.values()]:
             s.close()
         scene.close()
 
@@ -1090,6 +1126,10 @@ class RenderPool:
                      for c in cams}
         self.views = {c.name: np.ndarray((c.height, c.width, 3), np.uint8, buffer=self._shm[c.name].buf)
                       for c in cams}
+        self._mask_shm = ({c.name: shared_memory.SharedMemory(create=True, size=c.width * c.height)
+                           for c in cams} if scene.self_mask else {})
+        self.masks = {n: np.ndarray((c.height, c.width), np.bool_, buffer=m.buf)
+                      for c in cams for n, m in self._mask_shm.items() if n == c.name}
         # Workers are plain child processes of this interpreter (not multiprocessing's spawn,
         # which re-imports the caller's main script, nor fork, unsafe with zenoh's threads).
         authkey = secrets.token_bytes(16)
@@ -1100,13 +1140,14 @@ class RenderPool:
         self._conns: list[Connection] = []
         self._procs: list[subprocess.Popen[bytes]] = []
         names = {c.name: self._shm[c.name].name for c in cams}
+        mask_names = {n: m.name for n, m in self._mask_shm.items()}
         try:
             for w in range(workers):
                 mine = [c.name for i, c in enumerate(cams) if i % workers == w]
                 proc = subprocess.Popen([sys.executable, "-m", "covgs_sim.scene", address, authkey.hex()])
                 self._procs.append(proc)
                 conn = _accept(listener, proc, timeout=60.0)
-                conn.send((ctor, mine, names))
+                conn.send((ctor, mine, names, mask_names))
                 self._conns.append(conn)
             for conn in self._conns:
                 if not conn.poll(120) or conn.recv() != "ready":
@@ -1153,15 +1194,16 @@ class RenderPool:
         shutil.rmtree(getattr(self, "_tmp", ""), ignore_errors=True)
         self._conns, self._procs = [], []
         self.views = {}
+        self.masks = {}
         # the views must go before the segments can close
         import gc
 
         gc.collect()
-        for s in self._shm.values():
+        for s in [*self._shm.values(), *getattr(self, "_mask_shm", {}).values()]:
             s.close()
             with contextlib.suppress(FileNotFoundError):
                 s.unlink()
-        self._shm = {}
+        self._shm, self._mask_shm = {}, {}
 
 
 def _accept(listener: Listener, proc: subprocess.Popen[bytes], timeout: float) -> Connection:

@@ -85,6 +85,9 @@ def add_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--height", type=int, default=None, help="override every camera's height")
     ap.add_argument("--workers", type=int, default=None,
                     help="render processes (default: one per camera, at most the CPU count)")
+    ap.add_argument("--self-mask", action=argparse.BooleanOptionalAction, default=True,
+                    help="send the robot's own pixels with each image (Image.self_mask), as a "
+                    "robot's self filter would")
 
 
 class SimService:
@@ -100,7 +103,7 @@ class SimService:
         workers = default_workers(len(rig.cameras)) if ns.workers is None else int(ns.workers)
         # the workers start before the zenoh session so that no process is forked with its threads
         self.scene = Scene(cameras=rig, hammer=ns.hammer, seed=ns.seed, nail=ns.nail,
-                           render_workers=workers)
+                           render_workers=workers, self_mask=getattr(ns, "self_mask", True))
         self.names = list(self.scene.joint_names)
         self._index = {n: i for i, n in enumerate(self.names)}
         self.node = Node("sim", session)
@@ -230,11 +233,14 @@ class SimService:
                                     velocities=self._qdot.copy(), stamp=self._stamp()))
 
     def _publish_images(self, views: dict[str, np.ndarray], truth: Truth, stamp: float) -> None:
+        masks = self.scene.self_masks()
         for c in self.scene.rig.cameras:
+            mask = masks.get(c.name)
             self._pub_img[c.name].put(Image(
                 camera=c.name, width=c.width, height=c.height, encoding="rgb8", data=views[c.name],
                 K=np.asarray(c.K), T_world_cam=np.asarray(c.T_world_cam), frame_id=truth.frame_id,
-                episode=truth.episode, stamp=stamp))
+                episode=truth.episode, stamp=stamp,
+                self_mask=None if mask is None else Image.pack_mask(mask)))
         self._pub_truth.put(truth)
         self.node.counters.set("frame_id", float(truth.frame_id))
 

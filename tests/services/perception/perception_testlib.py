@@ -113,16 +113,19 @@ class Bus:
 
     # -- publishing
     def publish_set(self, frame_id: int, pixels: dict[str, np.ndarray] | None = None,
-                    episode: int = 0) -> float:
-        """One image per camera with this frame id and the same (wall-clock) stamp."""
+                    episode: int = 0, self_masks: dict[str, np.ndarray] | None = None) -> float:
+        """One image per camera with this frame id and the same (wall-clock) stamp
+        (``self_masks``: camera -> (H, W) bool, sent as the image's self mask)."""
         stamp = time.time()
         with self._lock:
             self.published[frame_id] = stamp
         for cam in self.cameras:
             data = (pixels or {}).get(cam, self.pixels[cam])
+            mask = (self_masks or {}).get(cam)
             self._pubs[cam].put(encode(Image(
                 camera=cam, width=self.width, height=self.height, encoding="rgb8", data=data,
-                K=K, frame_id=frame_id, episode=episode, stamp=stamp)))
+                K=K, frame_id=frame_id, episode=episode, stamp=stamp,
+                self_mask=None if mask is None else Image.pack_mask(mask))))
         return stamp
 
     def put_raw(self, key: str, payload: bytes) -> None:

@@ -129,6 +129,22 @@ def test_errors_for_frame_sets_with_overlays(start: Start, bus: Bus, models: Mod
     assert c["images"] == 6 and c.get("process_errors", 0) == 0 and c["model_swaps"] == 1
 
 
+@pytest.mark.parametrize("use_mask", [True, False])
+def test_no_features_on_the_robots_own_pixels(start: Start, bus: Bus, models: Models,
+                                              use_mask: bool) -> None:
+    """An image whose self mask covers it all leaves its camera without features (NaN), the
+    other camera's image without one is served as before; ``--set self_mask=0`` ignores it."""
+    svc = start("--model", str(models["one"][0]), *([] if use_mask else ["--set", "self_mask=0"]))
+    everything = {"a": np.ones((bus.height, bus.width), bool)}
+    bus.publish_set(5, self_masks=everything)
+    msg = bus.wait_error(5)
+    for b in msg.blocks:
+        masked = b.camera == "a" and use_mask
+        assert np.isnan(b.error).all() == masked, (b.camera, b.name)
+        assert len(b.scores) == (0 if masked else 1)
+    assert bus.counters(svc.instance).get("process_errors", 0) == 0
+
+
 def test_a_new_episode_drops_the_image_history(start: Start, bus: Bus, models: Models) -> None:
     """Frames of a new episode (a sim reset) are another scene: the history-keeping model
     (the vote over time) starts afresh, and the error names the episode it describes."""

@@ -281,3 +281,30 @@ def test_render_depends_on_state_not_history() -> None:
     finally:
         a.close()
         b.close()
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_the_self_mask_is_the_robots_own_pixels(workers: int) -> None:
+    """The mask drawn with each image is exactly the arm's and gripper's pixels of a full
+    segmentation render, in the workers too, and never the hammer the gripper holds."""
+    s = Scene(hammer="A", seed=3, render_size=(160, 120), render_workers=workers, self_mask=True)
+    try:
+        robot = [b for r, b in s.body_ids().items() if r == "robot" or r.startswith("gripper.")]
+        for qd in (np.zeros(7), np.full(7, 0.3)):
+            s.step(qd, 0.1)
+            s.render_views()
+            got = {k: v.copy() for k, v in s.self_masks().items()}
+            seg = s.render_masks()
+            hammer = _hammer_pixels(s, seg)
+            for cam, m in seg.items():
+                want = np.isin(m & ((1 << 24) - 1), robot) & (m >= 0)
+                assert want.sum() > 100, cam  # the arm is in view
+                np.testing.assert_array_equal(got[cam], want)
+                assert hammer[cam].any() and not (got[cam] & hammer[cam]).any()
+    finally:
+        s.close()
+
+
+def test_no_self_mask_unless_asked(scene: Scene) -> None:
+    scene.render()
+    assert scene.self_masks() == {}

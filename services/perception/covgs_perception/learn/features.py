@@ -97,13 +97,20 @@ class FeatureExtractor:
                 edgeThreshold=15, patchSize=15, fastThreshold=fast_threshold,
             )
 
-    def __call__(self, image_rgb: np.ndarray) -> Features:
-        """One HxWx3 uint8 RGB image -> its :class:`Features` (at most ``max_keypoints``)."""
+    def __call__(self, image_rgb: np.ndarray, exclude: np.ndarray | None = None) -> Features:
+        """One HxWx3 uint8 RGB image -> its :class:`Features` (at most ``max_keypoints``).
+        ``exclude`` (H, W) bool: pixels where no keypoint may lie (the robot's own body, from
+        the source's self mask); the budget goes to the rest of the image."""
         img = np.ascontiguousarray(image_rgb)
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
             raise ValueError(f"expected an HxWx3 uint8 RGB image, got {img.shape} {img.dtype}")
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-        kps, desc = self._orb.detectAndCompute(gray, None)
+        allowed = None
+        if exclude is not None:
+            if exclude.shape != gray.shape:
+                raise ValueError(f"exclude must be {gray.shape}, got {exclude.shape}")
+            allowed = np.where(exclude, 0, 255).astype(np.uint8)
+        kps, desc = self._orb.detectAndCompute(gray, allowed)
         h, w = gray.shape
         if desc is None or not kps:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8),

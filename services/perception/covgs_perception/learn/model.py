@@ -129,12 +129,17 @@ class ModelConfig:
     # otherwise hold the target's first, unsettled choice from the third frame on, far from
     # the nail (6 of D's 10 Table III trials in session 15). 0: hold at once.
     target_hold_arm: float = 0.0
+    # run time, > 0: no features on the robot's own body where the source sends its self mask
+    # (Image.self_mask): the demonstrations show a hand, never the robot, and the scorer took
+    # the robot's grey flange and orange links for a head (hammer A, C: half and a third of the
+    # wrong tool choices on an evaluation video lay on the robot). 0: the mask is ignored
+    self_mask: float = 1.0
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
-            "target_vote", "target_hold", "target_hold_arm")
+            "target_vote", "target_hold", "target_hold_arm", "self_mask")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -313,14 +318,17 @@ class TaskModel:
     def keeps_history(self) -> bool:
         return self.cfg.use_motion or self.cfg.stick > 0 or self.cfg.vote > 0
 
-    def features(self, image: np.ndarray, camera: str = "", stamp: float | None = None
-                 ) -> Features:
+    def features(self, image: np.ndarray, camera: str = "", stamp: float | None = None,
+                 self_mask: np.ndarray | None = None) -> Features:
         """The image's features; with image history (``use_motion`` or ``stick``) also where
         they were in the camera's previous image (which this call then replaces) and, with
-        ``use_motion``, how fast they move."""
+        ``use_motion``, how fast they move. ``self_mask`` (H, W) bool: the robot's own pixels,
+        where no feature is taken (with ``self_mask`` on; the demonstrations show no robot,
+        and the trained scorer mistook its grey flange and orange links for a hammer's head)."""
         if camera not in self._extractors:  # one each: the cameras run in parallel threads
             self._extractors[camera] = self._new_extractor()
-        feats = self._extractors[camera](image)
+        feats = self._extractors[camera](
+            image, self_mask if self.cfg.self_mask > 0 else None)
         if self.cfg.line_pixels:
             feats.line_image = line_image(np.asarray(image))
         if not self.keeps_history:
@@ -485,11 +493,15 @@ class TaskModel:
         return out
 
     def select_with_z(self, images: dict[str, np.ndarray], top_p: int = 1,
-                      stamp: float | None = None) -> list[Selection]:
-        """Selections (with the top instances' embeddings z) per camera, camera-major."""
+                      stamp: float | None = None,
+                      self_masks: dict[str, np.ndarray] | None = None) -> list[Selection]:
+        """Selections (with the top instances' embeddings z) per camera, camera-major.
+        ``self_masks``: camera -> (H, W) bool, the robot's own pixels (:meth:`features`)."""
+        masks = self_masks or {}
+
         def one(cam: str) -> list[Selection]:
-            return self.select_features(self.features(np.asarray(images[cam]), cam, stamp),
-                                        cam, top_p)
+            return self.select_features(
+                self.features(np.asarray(images[cam]), cam, stamp, masks.get(cam)), cam, top_p)
 
         cams = sorted(images)
         if len(cams) < 2:
@@ -502,9 +514,10 @@ class TaskModel:
         return [s for sel in self._pool.map(one, cams) for s in sel]
 
     def select(self, images: dict[str, np.ndarray], top_p: int = 1,
-               stamp: float | None = None) -> list[ConstraintBlock]:
+               stamp: float | None = None,
+               self_masks: dict[str, np.ndarray] | None = None) -> list[ConstraintBlock]:
         """One :class:`ConstraintBlock` per camera per constraint (see the module doc)."""
-        return [s.block() for s in self.select_with_z(images, top_p, stamp)]
+        return [s.block() for s in self.select_with_z(images, top_p, stamp, self_masks)]
 
     @property
     def n_members(self) -> int:

@@ -106,3 +106,18 @@ def test_positions_before_follow_the_scene_into_the_previous_image() -> None:
     ok = np.isfinite(before).all(axis=1)
     assert ok.mean() > 0.8
     np.testing.assert_allclose(np.median(now[ok] - before[ok], axis=0), [3.0, 0.0], atol=0.2)
+
+
+def test_no_keypoint_on_the_excluded_pixels_and_the_budget_goes_elsewhere() -> None:
+    img = next(iter(SynthDataset("A", 1).frames(0))).images["cam0"]
+    ex = FeatureExtractor(max_keypoints=48, grid=(4, 3))
+    plain = ex(img)
+    h, w = img.shape[:2]
+    exclude = np.zeros((h, w), bool)
+    exclude[:, : w // 2] = True  # the left half is the robot's
+    masked = ex(img, exclude)
+    assert (plain.xy[:, 0] < w // 2).sum() > 5  # there was something to exclude
+    assert (masked.xy[:, 0] >= w // 2 - 0.5).all()
+    assert len(masked) > (plain.xy[:, 0] >= w // 2).sum()  # the left half's quota moved right
+    with pytest.raises(ValueError, match="exclude"):
+        ex(img, np.zeros((h, w + 1), bool))
