@@ -40,6 +40,8 @@ EVALS: dict[str, tuple[str, str]] = {
     "trials": ("covgs_controller.trials:main", "robot trials with random grasps"),
     "labels": ("covgs_perception.learn.label_report:labels_main",
                "the demonstrations' training labels against the truth"),
+    "self-mask": ("covgs_perception.learn.self_mask_eval:main",
+                  "selection with and without the robot's self mask, on the eval motions"),
 }
 BENCHES: dict[str, tuple[str, str]] = {
     "sim": ("covgs_sim.bench:main", "camera publication rate of the simulator"),
