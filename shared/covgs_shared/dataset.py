@@ -52,6 +52,7 @@ __all__ = [
     "Frame",
     "is_dataset",
     "content_hash",
+    "self_mask_column",
     "video_key",
 ]
 
@@ -85,13 +86,21 @@ class EpisodeInfo:
 
 @dataclass
 class Frame:
-    """One frame set: ``images`` camera -> HxWx3 uint8 RGB (decoded video)."""
+    """One frame set: ``images`` camera -> HxWx3 uint8 RGB (decoded video); ``self_masks``
+    camera -> HxW bool, the robot's own pixels, for a dataset recorded with them."""
 
     index: int  # frame index within the episode
     timestamp: float  # seconds from the episode start
     images: dict[str, np.ndarray]
     truth: Truth
     joints: np.ndarray | None
+    self_masks: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def self_mask_column(camera: str) -> str:
+    """The frame rows' column of a camera's self mask: ``numpy.packbits`` of the HxW bool
+    mask, row-major (as ``Image.self_mask``), null where the frame has none."""
+    return f"observation.self_mask.{camera}"
 
 
 # ---------------------------------------------------------------------------- camera info
@@ -183,7 +192,7 @@ class DatasetWriter:
     """
 
     def __init__(self, root: str | Path, fps: int, cameras: list[CameraInfo], info: dict[str, Any],
-                 crf: int = 10, gop: int | None = None) -> None:
+                 crf: int = 10, gop: int | None = None, self_masks: bool = False) -> None:
         self.root = Path(root)
         if self.root.exists() and any(self.root.iterdir()):
             raise DatasetError(f"{self.root} exists and is not empty")
@@ -197,6 +206,9 @@ class DatasetWriter:
         self.info = dict(info)
         self.joint_names = [str(n) for n in info.get("joint_names", [])]
         self.task = str(info.get("task", "hammering"))
+        # frames carry the robot's self masks (columns self_mask_column(cam)); lossless in the
+        # frame table, not in the lossy video
+        self.self_masks = bool(self_masks)
         gop = gop or self.fps
         self._videos = {
             c.name: _VideoWriter(self.root / VIDEO_PATH.format(video_key=video_key(c.name), chunk_index=0,
@@ -218,9 +230,21 @@ class DatasetWriter:
     # --------------------------------------------------------------- frames
 
     def add_frame(self, images: dict[str, np.ndarray], truth: Truth,
-                  joints: np.ndarray | None = None) -> None:
+                  joints: np.ndarray | None = None,
+                  self_masks: dict[str, np.ndarray] | None = None) -> None:
+        """One frame set; ``self_masks`` camera -> HxW bool (a writer made with
+        ``self_masks``; a camera without one gets null)."""
         if self._closed:
             raise DatasetError("writer is closed")
+        if self_masks and not self.self_masks:
+            raise DatasetError("self_masks given to a writer made without self_masks=True")
+        packed: dict[str, bytes | None] = {}
+        for c in self.cameras:
+            m = (self_masks or {}).get(c.name)
+            if m is not None and np.shape(m) != (c.height, c.width):
+                raise DatasetError(f"camera {c.name}: self mask {np.shape(m)}, expected "
+                                   f"({c.height}, {c.width})")
+            packed[c.name] = None if m is None else np.packbits(np.asarray(m, bool)).tobytes()
         if set(images) != {c.name for c in self.cameras}:
             raise DatasetError(f"images for {sorted(images)}, cameras are {[c.name for c in self.cameras]}")
         for c in self.cameras:
@@ -245,7 +269,7 @@ class DatasetWriter:
             self._img_stats[c.name].add(images[c.name])
         frame_index = len(self._rows)
         self._rows.append({"truth": truth, "joints": None if joints is None else state,
-                           "frame_index": frame_index})
+                           "frame_index": frame_index, "self_masks": packed})
 
     def end_episode(self, meta: dict[str, Any]) -> EpisodeInfo:
         if not self._rows:
@@ -321,6 +345,10 @@ class DatasetWriter:
         cols["truth.frame_id"] = pa.array([int(r["truth"].frame_id) for r in self._rows], pa.int64())
         cols["truth.stamp"] = pa.array([float(r["truth"].stamp) for r in self._rows], pa.float64())
         cols["truth.msgpack"] = pa.array([encode(r["truth"]) for r in self._rows], pa.binary())
+        if self.self_masks:
+            for c in self.cameras:
+                cols[self_mask_column(c.name)] = pa.array(
+                    [r["self_masks"][c.name] for r in self._rows], pa.binary())
         return pa.table(cols)
 
     # --------------------------------------------------------------- finish
@@ -531,10 +559,13 @@ class Dataset:
 
     def _table(self) -> pa.Table:
         if self._data is None:
+            path = str(self.root / DATA_PATH.format(chunk_index=0, file_index=0))
+            have = set(pq.read_schema(path).names)
+            masks = [self_mask_column(c.name) for c in self.cameras
+                     if self_mask_column(c.name) in have]
             self._data = pq.read_table(
-                str(self.root / DATA_PATH.format(chunk_index=0, file_index=0)),
-                columns=["episode_index", "frame_index", "timestamp", "observation.state",
-                         "observation.state_valid", "truth.msgpack"])
+                path, columns=["episode_index", "frame_index", "timestamp", "observation.state",
+                               "observation.state_valid", "truth.msgpack", *masks])
         return self._data
 
     def truths(self, episode_index: int) -> list[Truth]:
@@ -570,11 +601,18 @@ class Dataset:
         blobs = t.column("truth.msgpack").to_pylist()
         stamps = t.column("timestamp").to_pylist()
         fidx = t.column("frame_index").to_pylist()
+        mask_cols = {c.name: (c, t.column(self_mask_column(c.name)).to_pylist())
+                     for c in self.cameras if self_mask_column(c.name) in t.column_names}
         for i in range(length):
             images = {name: next(dec) for name, dec in decoders.items()}
+            masks = {name: np.unpackbits(np.frombuffer(col[i], np.uint8),
+                                         count=c.width * c.height).reshape(c.height, c.width)
+                     .astype(bool)
+                     for name, (c, col) in mask_cols.items() if col[i] is not None}
             yield Frame(index=int(fidx[i]), timestamp=float(stamps[i]), images=images,
                         truth=self._truth(blobs[i]),
-                        joints=np.asarray(states[i], dtype=np.float32) if valid[i] else None)
+                        joints=np.asarray(states[i], dtype=np.float32) if valid[i] else None,
+                        self_masks=masks)
 
 
 def content_hash(root: str | Path) -> str:

@@ -154,3 +154,30 @@ def test_writer_refuses_bad_input(tmp_path: Path) -> None:
     w.close()
     with pytest.raises(DatasetError, match="not empty"):
         DatasetWriter(tmp_path / "ds", fps=10, cameras=_cams(), info={})
+
+
+def test_self_masks_are_kept_exactly_and_absent_where_not_recorded(tmp_path: Path) -> None:
+    rng = np.random.default_rng(2)
+    masks = [{"left": rng.random((H, W)) < 0.3, "right": rng.random((H, W)) < 0.1}
+             for _ in range(6)]
+    with DatasetWriter(tmp_path / "m", fps=20, cameras=_cams(), info={}, self_masks=True) as w:
+        for i, m in enumerate(masks):
+            im = {"left": _image(rng, i, 0), "right": _image(rng, i, 1)}
+            w.add_frame(im, _truth(rng, i), None, m if i != 2 else {"left": m["left"]})
+        w.end_episode({"hammer": "A", "kind": "robot"})
+    frames = list(Dataset(tmp_path / "m").frames(0))
+    for i, (fr, m) in enumerate(zip(frames, masks, strict=True)):
+        assert set(fr.self_masks) == ({"left"} if i == 2 else {"left", "right"})
+        for cam, got in fr.self_masks.items():
+            assert got.dtype == bool
+            np.testing.assert_array_equal(got, m[cam])
+    # a dataset written without them reads as before, with no masks
+    _write(tmp_path / "plain")
+    assert all(not fr.self_masks for fr in Dataset(tmp_path / "plain").frames(1))
+    im = {"left": _image(rng, 0, 0), "right": _image(rng, 0, 1)}
+    w = DatasetWriter(tmp_path / "x", fps=20, cameras=_cams(), info={})
+    with pytest.raises(DatasetError, match="self_masks"):
+        w.add_frame(im, _truth(rng, 0), None, {"left": masks[0]["left"]})
+    w = DatasetWriter(tmp_path / "y", fps=20, cameras=_cams(), info={}, self_masks=True)
+    with pytest.raises(DatasetError, match="self mask"):
+        w.add_frame(im, _truth(rng, 0), None, {"left": np.zeros((H, W + 1), bool)})

@@ -45,7 +45,7 @@ def record(out: str | Path, hammer: str, episodes: int, robot: bool = False,
     rig = load_cameras(cameras)
     n_workers = default_workers(len(rig.cameras)) if workers is None else workers
     scene = Scene(cameras=rig, hammer=hammer, seed=seed, render_size=render_size, nail=nail,
-                  render_workers=n_workers, vary_demonstrator=vary_demonstrator)
+                  render_workers=n_workers, vary_demonstrator=vary_demonstrator, self_mask=robot)
     kind = "robot" if robot else "human"
     motion = "random" if random_motion else ("scripted" if robot else "human")
     info = {"joint_names": scene.joint_names, "task": "hammering", "robot_type": "kuka_iiwa",
@@ -55,7 +55,9 @@ def record(out: str | Path, hammer: str, episodes: int, robot: bool = False,
             "cameras_file": str(rig.source) if rig.source else None}
     t_start = time.perf_counter()
     try:
-        with DatasetWriter(out, fps, scene.camera_infos(), info) as writer:
+        # the robot's videos keep its self masks, for the selection's evaluation to use them
+        # as perception does live
+        with DatasetWriter(out, fps, scene.camera_infos(), info, self_masks=robot) as writer:
             for ep in range(episodes):
                 ep_seed = seed * 100003 + ep
                 rng = np.random.default_rng(ep_seed)
@@ -106,13 +108,14 @@ def _record_episode(scene: Scene, writer: DatasetWriter, states: list[np.ndarray
     for i in range(len(states)):
         views = scene.render_collect()
         images = {k: v.copy() for k, v in views.items()}
+        masks = {k: v.copy() for k, v in scene.self_masks().items()}  # before the next render
         cur_truth, cur_joints = truth, joints
         if i + 1 < len(states):
             apply(i + 1)
             truth = scene.truth()
             joints = scene.q() if robot else None
             scene.render_start()
-        writer.add_frame(images, cur_truth, cur_joints)
+        writer.add_frame(images, cur_truth, cur_joints, masks or None)
 
 
 def _info(path: str) -> int:

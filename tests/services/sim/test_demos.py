@@ -51,6 +51,7 @@ def test_record_human_and_robot_demos(tmp_path: Path) -> None:
             assert frames[0].images[cam].shape == (120, 160, 3)
         # frames of one episode differ (the hammer moves), the end ones do not
         assert np.abs(frames[0].images["left"].astype(int) - frames[-1].images["left"]).max() > 50
+        assert all(not f.self_masks for f in frames)  # no robot in a human demonstration
 
     out = tmp_path / "robot"
     rc = main(["record", "--robot", "--random-motion", "--hammer", "A", "--episodes", "1",
@@ -63,6 +64,11 @@ def test_record_human_and_robot_demos(tmp_path: Path) -> None:
     frames = list(ds.frames(0))
     qs = np.stack([f.joints for f in frames])  # type: ignore[misc]
     assert qs.shape == (40, 7) and np.ptp(qs, axis=0).max() > 0.05
+    # the robot's videos keep its own pixels: part of each view, and they move with the arm
+    for f in frames:
+        assert set(f.self_masks) == {"left", "right"}
+        assert all(0.005 < m.mean() < 0.5 and m.shape == (120, 160) for m in f.self_masks.values())
+    assert (frames[0].self_masks["left"] != frames[-1].self_masks["left"]).any()
     assert main(["record", "--random-motion", "--out", str(tmp_path / "x")]) == 1  # needs --robot
 
 

@@ -139,7 +139,10 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
                     break
                 for cam in cams:
                     img = np.asarray(fr.images[cam])
-                    feats = model.features(img, cam, fi / float(od.ds.fps))
+                    # the robot's own pixels, where the videos keep them (perception's
+                    # input live too: Image.self_mask)
+                    feats = model.features(img, cam, fi / float(od.ds.fps),
+                                           getattr(fr, "self_masks", {}).get(cam))
                     sels: list[Selection] = model.select_features(feats, cam)
                     for i, (c, s) in enumerate(zip(model.task.constraints, sels, strict=True)):
                         picks = {
