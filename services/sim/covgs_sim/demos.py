@@ -59,17 +59,8 @@ def record(out: str | Path, hammer: str, episodes: int, robot: bool = False,
         # as perception does live
         with DatasetWriter(out, fps, scene.camera_infos(), info, self_masks=robot) as writer:
             for ep in range(episodes):
-                ep_seed = seed * 100003 + ep
-                rng = np.random.default_rng(ep_seed)
-                scene.set_mode("robot")
-                scene.reset(ep_seed)
-                n = int(rng.integers(frames[0], frames[1] + 1))
-                if robot:
-                    states: list[np.ndarray] = (robot_random_motion(scene, rng, n, fps) if random_motion
-                                                else robot_scripted_demo(scene, n, fps))
-                else:
-                    scene.set_mode("human")
-                    states = human_demo(scene, rng, n, fps)
+                ep_seed, states = episode_motion(scene, seed, ep, robot, random_motion, frames, fps)
+                n = len(states)
                 _record_episode(scene, writer, states, robot, fps)
                 meta = {"hammer": scene.hammer_spec.name, "kind": kind, "motion": motion,
                         "seed": ep_seed, "grasp": {"offset": scene.grasp.offset,
@@ -87,6 +78,23 @@ def record(out: str | Path, hammer: str, episodes: int, robot: bool = False,
         print(f"recorded {episodes} episodes to {out} in {time.perf_counter() - t_start:.1f} s",
               file=sys.stderr)
     return Path(out)
+
+
+def episode_motion(scene: Scene, seed: int, episode: int, robot: bool, random_motion: bool,
+                   frames: tuple[int, int], fps: int) -> tuple[int, list[np.ndarray]]:
+    """Episode ``episode`` of a recording with ``seed``: the scene reset for it and its states
+    (joint positions for the robot, tool poses for a human demonstration), with the
+    episode's seed. What :func:`record` draws, and what a replay of it must draw."""
+    ep_seed = seed * 100003 + episode
+    rng = np.random.default_rng(ep_seed)
+    scene.set_mode("robot")
+    scene.reset(ep_seed)
+    n = int(rng.integers(frames[0], frames[1] + 1))
+    if robot:
+        return ep_seed, (robot_random_motion(scene, rng, n, fps) if random_motion
+                         else robot_scripted_demo(scene, n, fps))
+    scene.set_mode("human")
+    return ep_seed, human_demo(scene, rng, n, fps)
 
 
 def _record_episode(scene: Scene, writer: DatasetWriter, states: list[np.ndarray], robot: bool,

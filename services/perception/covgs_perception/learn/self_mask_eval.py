@@ -1,10 +1,11 @@
 """What the robot's self mask does to the learned selection, on the evaluation videos' motions.
 
-The recorded evaluation videos keep no self mask (their mp4 files hold the pixels only), so
-this command draws the same episodes again: ``covgs demos record --robot --random-motion
---hammer H --seed S`` episode ``e`` is the scene reset with seed ``S * 100003 + e`` and the
-random motion of that seed, which :func:`evaluate_self_mask` replays in an in-process
-simulator (the ``covgs_sim`` package, as ``covgs demo`` needs it too). Every frame is selected
+The comparison wants the very frames of the evaluation videos with and without the mask,
+and videos recorded before the masks were kept have none, so this command draws the same
+episodes again: ``covgs demos record --robot --random-motion --hammer H --seed S`` episode
+``e`` is :func:`covgs_sim.demos.episode_motion`'s, which :func:`evaluate_self_mask` replays
+in an in-process simulator (the ``covgs_sim`` package, which ``covgs demo`` needs too), with
+no video compression between. Every frame is selected
 twice by the same model, once with the robot's own pixels excluded from the features
 (:attr:`ModelConfig.self_mask` on, the pixels of :meth:`covgs_sim.scene.Scene.self_masks`) and
 once without; per constraint it reports the share of frames whose top-1 choice is right
@@ -56,7 +57,7 @@ def evaluate_self_mask(models: dict[str, TaskModel], hammer: str, seed: int, epi
                        log: Any = None) -> dict[str, Any]:
     """``models``: mode (``plain``, ``masked``) -> a model whose ``self_mask`` setting matches
     (two instances: each keeps its own image history). -> ``{mode: {kind: counts}}``."""
-    from covgs_sim.motion import robot_random_motion
+    from covgs_sim.demos import episode_motion
     from covgs_sim.scene import Scene
 
     scene = Scene(hammer=hammer, seed=seed, self_mask=True)
@@ -64,12 +65,8 @@ def evaluate_self_mask(models: dict[str, TaskModel], hammer: str, seed: int, epi
     counts: dict[str, dict[str, np.ndarray]] = {m: {} for m in models}
     try:
         for ep in range(episodes):
-            ep_seed = seed * 100003 + ep
-            rng = np.random.default_rng(ep_seed)
-            scene.set_mode("robot")
-            scene.reset(ep_seed)
-            n = int(rng.integers(frames[0], frames[1] + 1))
-            states = robot_random_motion(scene, rng, n, fps)
+            _, states = episode_motion(scene, seed, ep, True, True, frames, fps)
+            n = len(states)
             for m in models.values():
                 m.reset_motion()
             for i, q in enumerate(states):
