@@ -40,7 +40,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from covgs_shared.messages import CameraInfo, Truth
+from covgs_shared.messages import CameraInfo, Truth, pack_mask, unpack_mask
 from covgs_shared.wire import WireError, decode_as, encode
 
 __all__ = [
@@ -244,7 +244,7 @@ class DatasetWriter:
             if m is not None and np.shape(m) != (c.height, c.width):
                 raise DatasetError(f"camera {c.name}: self mask {np.shape(m)}, expected "
                                    f"({c.height}, {c.width})")
-            packed[c.name] = None if m is None else np.packbits(np.asarray(m, bool)).tobytes()
+            packed[c.name] = None if m is None else pack_mask(m).tobytes()
         if set(images) != {c.name for c in self.cameras}:
             raise DatasetError(f"images for {sorted(images)}, cameras are {[c.name for c in self.cameras]}")
         for c in self.cameras:
@@ -605,9 +605,7 @@ class Dataset:
                      for c in self.cameras if self_mask_column(c.name) in t.column_names}
         for i in range(length):
             images = {name: next(dec) for name, dec in decoders.items()}
-            masks = {name: np.unpackbits(np.frombuffer(col[i], np.uint8),
-                                         count=c.width * c.height).reshape(c.height, c.width)
-                     .astype(bool)
+            masks = {name: unpack_mask(col[i], c.width, c.height)
                      for name, (c, col) in mask_cols.items() if col[i] is not None}
             yield Frame(index=int(fidx[i]), timestamp=float(stamps[i]), images=images,
                         truth=self._truth(blobs[i]),

@@ -21,6 +21,17 @@ from covgs_shared.wire import Message, register
 ENCODINGS = ("rgb8", "bgr8", "mono8", "jpeg")
 
 
+def pack_mask(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool -> ``numpy.packbits`` of it, row-major: what ``Image.self_mask`` holds."""
+    return np.packbits(np.asarray(mask, bool).reshape(-1))
+
+
+def unpack_mask(bits: np.ndarray | bytes, width: int, height: int) -> np.ndarray:
+    """The inverse of :func:`pack_mask`: (height, width) bool."""
+    raw = np.frombuffer(bits, np.uint8) if isinstance(bits, bytes) else np.asarray(bits, np.uint8)
+    return np.unpackbits(raw, count=width * height).reshape(height, width).astype(bool)
+
+
 def _f64(a: Any, shape: tuple[int, ...] | None = None, name: str = "") -> np.ndarray:
     arr = np.asarray(a, dtype=np.float64)
     if shape is not None and arr.shape != shape:
@@ -69,17 +80,13 @@ class Image(Message):
             if tuple(self.data.shape) != want:
                 raise ValueError(f"data shape {self.data.shape} != {want} for {self.encoding}")
 
-    @staticmethod
-    def pack_mask(mask: np.ndarray) -> np.ndarray:
-        """(H, W) bool -> the packed bits that ``self_mask`` holds."""
-        return np.packbits(np.asarray(mask, bool).reshape(-1))
+    pack_mask = staticmethod(pack_mask)
 
     def self_mask_array(self) -> np.ndarray | None:
         """The robot's own pixels as an (H, W) bool array, or None when not sent."""
         if self.self_mask is None:
             return None
-        bits = np.unpackbits(self.self_mask, count=self.width * self.height)
-        return bits.reshape(self.height, self.width).astype(bool)
+        return unpack_mask(self.self_mask, self.width, self.height)
 
     def rgb(self) -> np.ndarray:
         """The pixels as an HxWx3 uint8 RGB array (decoding jpeg when needed)."""

@@ -315,8 +315,7 @@ class PerceptionService:
         # the stamp gives a motion-aware model the time since the previous frame set
         masks = {cam: m for cam, img in fs.images.items()
                  if (m := img.self_mask_array()) is not None}
-        blocks = (model.select(rgb, top_p=self._top_p, stamp=fs.stamp, self_masks=masks)
-                  if masks else model.select(rgb, top_p=self._top_p, stamp=fs.stamp))
+        blocks = model.select(rgb, top_p=self._top_p, stamp=fs.stamp, self_masks=masks or None)
         msg = GeometricError(
             task=self.task_name, error=GeometricError.stack(blocks), blocks=blocks,
             image_seq=fs.frame_id, image_stamp=fs.stamp, source="learned", model=model_id(model),

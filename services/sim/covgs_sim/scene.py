@@ -818,8 +818,8 @@ class Scene:
         out = {}
         for c in self.rig.cameras:
             mask = None
-            if self.self_mask:
-                mask = self._masks[c.name] = np.zeros((c.height, c.width), bool)
+            if self.self_mask:  # _render_camera clears it
+                mask = self._masks.setdefault(c.name, np.zeros((c.height, c.width), bool))
             out[c.name] = self._render_camera(c, p.ER_NO_SEGMENTATION_MASK, mask_out=mask)[0]
         return out
 
@@ -1128,8 +1128,9 @@ class RenderPool:
                       for c in cams}
         self._mask_shm = ({c.name: shared_memory.SharedMemory(create=True, size=c.width * c.height)
                            for c in cams} if scene.self_mask else {})
-        self.masks = {n: np.ndarray((c.height, c.width), np.bool_, buffer=m.buf)
-                      for c in cams for n, m in self._mask_shm.items() if n == c.name}
+        self.masks = {c.name: np.ndarray((c.height, c.width), np.bool_,
+                                         buffer=self._mask_shm[c.name].buf)
+                      for c in cams if c.name in self._mask_shm}
         # Workers are plain child processes of this interpreter (not multiprocessing's spawn,
         # which re-imports the caller's main script, nor fork, unsafe with zenoh's threads).
         authkey = secrets.token_bytes(16)

@@ -38,18 +38,11 @@ MODES = ("plain", "masked")
 TOOL_NODES = {"point_to_point": 1, "point_to_line": 1, "line_to_line": 2}
 
 
-def _on(mask: np.ndarray, xy: np.ndarray) -> bool:
+def _on(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Whether each of the points ``xy`` (n, 2) lies on the mask's pixels. -> (n,) bool."""
     h, w = mask.shape
     ij = np.clip(np.round(np.asarray(xy, np.float64)).astype(np.int64), 0, [w - 1, h - 1])
-    return bool(mask[ij[:, 1], ij[:, 0]].any())
-
-
-def _share_on(mask: np.ndarray, xy: np.ndarray) -> float:
-    if not len(xy):
-        return 0.0
-    h, w = mask.shape
-    ij = np.clip(np.round(np.asarray(xy, np.float64)).astype(np.int64), 0, [w - 1, h - 1])
-    return float(mask[ij[:, 1], ij[:, 0]].mean())
+    return np.asarray(mask[ij[:, 1], ij[:, 0]], bool).reshape(-1)
 
 
 def evaluate_self_mask(models: dict[str, TaskModel], hammer: str, seed: int, episodes: int,
@@ -79,7 +72,8 @@ def evaluate_self_mask(models: dict[str, TaskModel], hammer: str, seed: int, epi
                     for mode, model in models.items():
                         feats = model.features(img, cam, i / fps, masks[cam])
                         share = counts[mode].setdefault("features", np.zeros(5))
-                        share[:2] += [1, _share_on(masks[cam], feats.xy)]
+                        on = _on(masks[cam], feats.xy)
+                        share[:2] += [1, float(on.mean()) if len(on) else 0.0]
                         for c, s in zip(model.task.constraints, model.select_features(feats, cam),
                                         strict=True):
                             row = counts[mode].setdefault(c.kind, np.zeros(5))
@@ -88,7 +82,7 @@ def evaluate_self_mask(models: dict[str, TaskModel], hammer: str, seed: int, epi
                                 continue
                             px = s.pixels[0]
                             tool_ok, target_ok = correct_parts(c, px, truth, cam, Ks[cam])
-                            on_robot = _on(masks[cam], px[:TOOL_NODES[c.kind]])
+                            on_robot = bool(_on(masks[cam], px[:TOOL_NODES[c.kind]]).any())
                             row[1:] += [tool_ok and target_ok, tool_ok, target_ok,
                                         (not tool_ok) and on_robot]
             if log:
