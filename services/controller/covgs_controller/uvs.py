@@ -61,10 +61,11 @@ controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motion
 4. CONVERGED when ``||E|| < tolerance`` for ``converge_frames`` frames in a row; back to SERVO
    when it exceeds ``hysteresis * tolerance``.
 
-Two options, off by default (the README has what they did in the learned trials): a noise
+Options, off by default (the README has what they did in the learned trials): a noise
 deadband (``deadband_k``: each component shrunk towards zero by k robust standard deviations
 of its recent innovations, :func:`shrink`, for the law, the progress tests and convergence),
-and smaller probes for the re-probes (``reprobe_delta``).
+smaller probes for the re-probes (``reprobe_delta``), and no re-probe for a stall or a growth
+once |E| is under a share of where the episode began (``quiet_share``).
 
 The controller is driven by observations, never by a clock: :meth:`UVSController.step` takes
 one (error, joints, stamp) sample and returns one velocity command, so a lockstep plant gets
@@ -339,6 +340,11 @@ class UVSConfig:
     # under settle_share times the episode's first |E| (progress under the old selection).
     # 0: off (README: the learned trials)
     settle_share: float = 0.0
+    # no re-probe for a stall or a growth while |E| (the median of the last stall_frames / 4
+    # frames) is under quiet_share times the episode's first |E|: there the error has come
+    # down to what a learned selection's jitter leaves (a right choice may sit anywhere on the
+    # face and the nail's top), and a re-probe swings the face some 40 mm off the nail. 0: off
+    quiet_share: float = 0.0
     # innovation gate: a component further than gate_abs + gate_rel |J dq| (+ the noise) from
     # what J predicts is an outlier (a selection that jumped) and the prediction stands in for
     # it, until it has been out gate_frames frames in a row (then the jump is real); 0: off
@@ -386,7 +392,7 @@ class UVSConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k", "backtrack", "trust_ref",
-                     "settle_share", "deadband_k"):
+                     "settle_share", "quiet_share", "deadband_k"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -474,7 +480,9 @@ class UVSController:
         self.gains = np.ones(0)  # the last servo step's trust_gains (m,)
         self._jumped = np.zeros(0, dtype=bool)  # measured now after being held: no secant
         self._norm_w = math.inf  # |g * E| of the last servo step, ungated (backtrack test)
-        self._first_norm = math.nan  # |E| of the episode's first observation (settle_share)
+        # |E| where the episode began, the median of its first still frames (settle_share,
+        # quiet_share)
+        self._first_norm = math.nan
         self._settled = False  # settled (settle_share): CONVERGED, commands zero until reset
 
     @property
@@ -502,8 +510,6 @@ class UVSController:
             self._period.update(float(t))
         self.stats["steps"] += 1
         self.error_norm = float(np.linalg.norm(e))
-        if math.isnan(self._first_norm):
-            self._first_norm = self.error_norm
         if self.phase == PHASE_FAULT or self._settled:
             return np.zeros(self.n)
         if self.m is not None and e.shape[0] != self.m:
@@ -582,6 +588,8 @@ class UVSController:
             e, q = yield np.zeros(self.n)
             samples.append(e)
         obs = (e, q)
+        if math.isnan(self._first_norm):
+            self._first_norm = float(np.linalg.norm(np.median(np.stack(samples), axis=0)))
         if start is not None and cfg.settle_share > 0:
             back = float(np.linalg.norm(np.median(np.stack(samples), axis=0)))
             if back > cfg.backtrack * self._least \
@@ -737,7 +745,7 @@ class UVSController:
         # and an error within a band's width of the noise is as far as this error goes: its
         # stall is no sign of a wrong J, nor is its growth from a least of about zero
         near_noise = cfg.deadband_k > 0 and norm <= float(np.linalg.norm(band))
-        if norm > cfg.tolerance and probing_allowed and not near_noise:
+        if norm > cfg.tolerance and probing_allowed and not near_noise and not self._quiet():
             if self._growing >= cfg.diverge_frames and norm > cfg.diverge_factor * self._best:
                 return self._start_explore((e, q), f"re-probe: error grew to {norm:.3g}")
             if stalled:
@@ -769,6 +777,15 @@ class UVSController:
                 or self._innovations[-1].shape[0] != m:
             return np.zeros(m)
         return self.cfg.deadband_k * 1.4826 * np.median(np.stack(self._innovations), axis=0)
+
+    def _quiet(self) -> bool:
+        """Is |E| down to under ``quiet_share`` of where the episode began (the median of the
+        last ``stall_frames / 4`` frames, so one frame that dips does not make it so)?"""
+        cfg = self.cfg
+        if cfg.quiet_share <= 0 or not self._recent or math.isnan(self._first_norm):
+            return False
+        k = max(1, cfg.stall_frames // 4)
+        return float(np.median(list(self._recent)[-k:])) < cfg.quiet_share * self._first_norm
 
     def _stalled(self) -> bool:
         """Did |E| fall by less than ``stall_drop`` over the last ``stall_frames`` frames? The

@@ -641,3 +641,39 @@ def test_a_reprobe_swings_the_joints_by_reprobe_delta_the_first_exploration_by_p
     second, _ = _max_swing(ctrl, A, q)
     # a probe counts as reached within probe_reach (a quarter) of its d
     assert 0.075 <= first <= 0.105 and 0.015 <= second <= 0.021, (first, second)
+
+
+def _reprobes_near_the_goal(quiet_share: float, seed: int) -> tuple[int, int]:
+    """The biased, jumping plant of :func:`_noisy_goal_run`, started at |E| = 1. -> (the
+    re-probes that started while |E| (the median of the last stall_frames / 4 frames) was
+    under 0.3 of where it began, all re-probes)."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 0.5, (4, 7))
+    cfg = UVSConfig(quiet_share=quiet_share)
+    ctrl = UVSController(7, cfg)
+    q = rng.uniform(-1.0, 1.0, 7)
+    q /= np.linalg.norm(A @ q)
+    norms: list[float] = []
+    near = 0
+    for k in range(400):
+        noise = np.zeros(4)
+        if k >= cfg.noise_frames:
+            noise[:3] = rng.normal(0.0, 0.003, 3)
+            noise[3] = 0.1 + rng.normal(0.0, 0.08)
+        e = A @ q + noise
+        before = ctrl.phase
+        qdot = ctrl.step(e, q, k * 0.1)
+        if before == "SERVO" and ctrl.phase == "EXPLORE":
+            near += float(np.median(norms[-cfg.stall_frames // 4:])) < 0.3 * ctrl._first_norm
+        if ctrl.phase == "SERVO":
+            norms.append(float(np.linalg.norm(e)))
+        q = q + qdot * 0.1
+    return near, ctrl.stats["explorations"] - 1
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_no_reprobe_once_the_error_is_down_to_a_share_of_where_it_began(seed):
+    plain_near, plain_all = _reprobes_near_the_goal(0.0, seed)
+    near, every = _reprobes_near_the_goal(0.3, seed)
+    assert plain_near >= 1  # the plain controller re-probes at the noise floor
+    assert near == 0 and every < plain_all
