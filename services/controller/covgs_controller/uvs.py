@@ -588,14 +588,13 @@ class UVSController:
             e, q = yield np.zeros(self.n)
             samples.append(e)
         obs = (e, q)
+        still = float(np.linalg.norm(np.median(np.stack(samples), axis=0)))
         if math.isnan(self._first_norm):
-            self._first_norm = float(np.linalg.norm(np.median(np.stack(samples), axis=0)))
-        if start is not None and cfg.settle_share > 0:
-            back = float(np.linalg.norm(np.median(np.stack(samples), axis=0)))
-            if back > cfg.backtrack * self._least \
-                    and self._least < cfg.settle_share * self._first_norm:
-                raise Settled(f"settled where |E| was least ({self._least:.3g}); there it is "
-                              f"{back:.3g} now: the selection changed, not the arm")
+            self._first_norm = still
+        if (start is not None and cfg.settle_share > 0 and still > cfg.backtrack * self._least
+                and self._least < cfg.settle_share * self._first_norm):
+            raise Settled(f"settled where |E| was least ({self._least:.3g}); there it is "
+                          f"{still:.3g} now: the selection changed, not the arm")
         self.noise = max(robust_sigma(np.stack(samples)), cfg.noise_floor)
         threshold = cfg.noise_factor * math.sqrt(2.0) * self.noise
         J = np.zeros((e.shape[0], self.n))
