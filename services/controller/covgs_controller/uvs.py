@@ -783,8 +783,13 @@ class UVSController:
         cfg = self.cfg
         if cfg.quiet_share <= 0 or not self._recent or math.isnan(self._first_norm):
             return False
-        k = max(1, cfg.stall_frames // 4)
-        return float(np.median(list(self._recent)[-k:])) < cfg.quiet_share * self._first_norm
+        return self._quarter_median(newest=True) < cfg.quiet_share * self._first_norm
+
+    def _quarter_median(self, newest: bool) -> float:
+        """The median |E| of the newest (or oldest) ``stall_frames / 4`` frames of the window."""
+        k = max(1, self.cfg.stall_frames // 4)
+        window = list(self._recent)
+        return float(np.median(window[-k:] if newest else window[:k]))
 
     def _stalled(self) -> bool:
         """Did |E| fall by less than ``stall_drop`` over the last ``stall_frames`` frames? The
@@ -794,9 +799,7 @@ class UVSController:
         cfg = self.cfg
         if len(self._recent) < cfg.stall_frames:
             return False
-        k = max(1, cfg.stall_frames // 4)
-        window = list(self._recent)
-        return float(np.median(window[-k:])) > (1.0 - cfg.stall_drop) * float(np.median(window[:k]))
+        return self._quarter_median(newest=True) > (1.0 - cfg.stall_drop) * self._quarter_median(newest=False)
 
     def _fault(self, why: str) -> np.ndarray:
         self.phase = PHASE_FAULT
