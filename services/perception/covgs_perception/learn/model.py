@@ -107,6 +107,11 @@ class ModelConfig:
     # 0.8 raised ConAcc in every cell of the evaluation at the same Acc (perception README)
     vote: float = 0.8
     vote_radius: float = 8.0  # px in a 640 x 480 view: a pick within it is the same choice
+    # run time, in [0, 1): a voted choice's pixels are this share the followed ones and the
+    # rest the new pick's (temporal.VoteFilter ``smooth``): the same choice is another keypoint
+    # of the same part from frame to frame, and near the goal those jumps are most of the
+    # error. 0: each frame's pick as it is
+    vote_smooth: float = 0.0
     # run time, > 0: the tool's part and the target's part of the picks are voted on each on
     # their own, the target's with this share kept per frame and its choices held where they
     # were picked (a target stands still before a fixed camera); 0: the whole instance is one
@@ -139,7 +144,7 @@ class ModelConfig:
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
-            "target_vote", "target_hold", "target_hold_arm", "self_mask")
+            "vote_smooth", "target_vote", "target_hold", "target_hold_arm", "self_mask")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -162,6 +167,8 @@ def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
         if key in ("vote", "target_vote") and v >= 1:
             raise ValueError(f"{key} must be < 1 (the share of its votes a pick keeps), "
                              f"got {value!r}")
+        if key == "vote_smooth" and v >= 1:
+            raise ValueError(f"vote_smooth must be < 1 (the followed pixels' share), got {value!r}")
         if key == "vote_radius" and v <= 0:
             raise ValueError(f"vote_radius must be > 0, got {value!r}")
         setattr(new, key, v)
@@ -412,7 +419,8 @@ class TaskModel:
         for key, nodes, decay, follow in parts:
             vf = self._votes.get(key)
             if vf is None:
-                vf = self._votes[key] = VoteFilter(decay, radius, follow=follow)
+                vf = self._votes[key] = VoteFilter(decay, radius, follow=follow,
+                                                       smooth=self.cfg.vote_smooth)
             hold = False
             if flow is None:
                 self._hold_armed.discard(key)

@@ -10,8 +10,12 @@ other picks come and go:
 - each frame, every hypothesis moves with the image (``flow``; not with ``follow=False``, for
   the choices of a target that stands still before a fixed camera), its votes decay by ``decay``,
   and the frame's top-1 pick adds one vote to the hypothesis it matches (each node within
-  ``radius`` pixels; the pick's own pixels replace the followed ones, so following does not
-  drift) or starts a new one;
+  ``radius`` pixels) or starts a new one. The matched hypothesis's pixels become the pick's
+  (so following does not drift), or with ``smooth`` > 0 the blend
+  ``smooth * followed + (1 - smooth) * pick``: the same choice is a different keypoint of the
+  same part from frame to frame (within ``radius``), and the blend averages those jumps out
+  of the error while the flow carries the hypothesis along with the motion, so it lags
+  nothing that the flow follows;
 - the output is the hypothesis with the most votes; the current one stays until another has
   strictly more (no flipping between equals).
 
@@ -47,15 +51,18 @@ class VoteFilter:
     """
 
     def __init__(self, decay: float, radius: float, max_hypotheses: int = 8,
-                 follow: bool = True) -> None:
+                 follow: bool = True, smooth: float = 0.0) -> None:
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"decay must be in [0, 1), got {decay}")
+        if not 0.0 <= smooth < 1.0:
+            raise ValueError(f"smooth must be in [0, 1), got {smooth}")
         if radius <= 0:
             raise ValueError(f"radius must be > 0, got {radius}")
         self.decay = float(decay)
         self.radius = float(radius)
         self.max_hypotheses = int(max_hypotheses)
         self.follow = follow  # False: the choices stand still between frames (a fixed target)
+        self.smooth = float(smooth)  # the followed pixels' share in a matched hypothesis's new ones
         self.hypotheses: list[Hypothesis] = []
         self._current: Hypothesis | None = None
 
@@ -89,7 +96,7 @@ class VoteFilter:
             if match is None:
                 match = Hypothesis(pick.copy(), 0.0)
                 self.hypotheses.append(match)
-            match.xy = pick.copy()
+            match.xy = self.smooth * match.xy + (1.0 - self.smooth) * pick
             match.votes += 1.0
         self.hypotheses = [h for h in self.hypotheses if h.votes >= MIN_VOTES]
         self.hypotheses.sort(key=lambda h: -h.votes)

@@ -281,6 +281,10 @@ def test_run_time_settings_change_the_pruning_and_name_a_bad_field() -> None:
         m.set_run_time(vote=1)
     with pytest.raises(ValueError, match="vote_radius must be > 0"):
         m.set_run_time(vote_radius=0)
+    with pytest.raises(ValueError, match="vote_smooth must be < 1"):
+        m.set_run_time(vote_smooth="1")
+    m.set_run_time(vote_smooth="0.8")
+    assert m.cfg.vote_smooth == 0.8
     assert m.sizes.nodes == ModelConfig().run_nodes  # a refused change changes nothing
 
 

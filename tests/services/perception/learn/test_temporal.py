@@ -59,6 +59,33 @@ def test_held_choices_move_with_the_image_and_are_forgotten_when_lost() -> None:
     assert len(vf.hypotheses) == 1
 
 
+def test_a_smoothed_choice_averages_keypoint_jumps_and_keeps_up_with_the_motion() -> None:
+    rng = np.random.default_rng(1)
+
+    def run(smooth: float, step: float) -> tuple[np.ndarray, np.ndarray]:
+        """A choice moving ``step`` px a frame, picked each frame as a keypoint up to 4 px off
+        it; the flow follows the motion exactly. Returns the outputs' offsets from the true
+        pixels and the true pixels."""
+        vf = VoteFilter(decay=0.8, radius=8.0, smooth=smooth)
+        offsets, truth = [], A.copy()
+        shift = np.array([step, 0.0])
+        for t in range(60):
+            truth = A + t * shift
+            pick = truth + rng.uniform(-4.0, 4.0, truth.shape)
+            out = vf.update(pick, lambda p: np.asarray(p) + shift)
+            offsets.append(out - truth)
+        return np.array(offsets[10:]), truth
+
+    for step in (0.0, 4.0):
+        raw, _ = run(0.0, step)
+        smoothed, _ = run(0.8, step)
+        # the picks' own pixels jump by up to 8 px between frames; the blend's much less,
+        assert np.abs(np.diff(raw, axis=0)).mean() > 3.0 * np.abs(np.diff(smoothed, axis=0)).mean()
+        # and it stays on the moving choice: no lag behind the motion the flow carries
+        assert np.abs(smoothed.mean(axis=0)).max() < 1.0
+        assert np.abs(smoothed).max() < 4.0
+
+
 def test_a_still_filter_holds_its_choices_where_they_were_picked() -> None:
     """A fixed target's part: the flow near it is the tool's, passing over it."""
     target = A[1:]
@@ -97,6 +124,8 @@ def test_bad_settings_are_refused() -> None:
         VoteFilter(decay=1.0, radius=8.0)
     with pytest.raises(ValueError, match="radius"):
         VoteFilter(decay=0.8, radius=0.0)
+    with pytest.raises(ValueError, match="smooth"):
+        VoteFilter(decay=0.8, radius=8.0, smooth=1.0)
 
 
 def test_feature_flow_moves_a_point_with_the_features_around_it() -> None:
