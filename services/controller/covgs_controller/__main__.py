@@ -76,6 +76,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--quiet-share", type=float, default=d.quiet_share,
                    help="no re-probe for a stall or a growth while |E| is under this times the "
                         "episode's first |E| (0: off)")
+    p.add_argument("--quiet-stop", action=argparse.BooleanOptionalAction, default=d.quiet_stop,
+                   help="with --quiet-share: a stall under that share settles (CONVERGED, held "
+                        "until the next episode) instead of servoing on")
     p.add_argument("--deadband-k", type=float, default=d.deadband_k,
                    help="each error component is shrunk towards zero by this many robust standard "
                         "deviations of its recent innovations, for the law, the progress tests "
@@ -112,7 +115,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
                         gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,
                         backtrack=ns.backtrack, trust_ref=ns.trust_ref,
                         secant_skips_jumps=ns.secant_skips_jumps, settle_share=ns.settle_share,
-                        quiet_share=ns.quiet_share, deadband_k=ns.deadband_k)
+                        quiet_share=ns.quiet_share, quiet_stop=ns.quiet_stop,
+                        deadband_k=ns.deadband_k)
     except ValueError as exc:  # the field's flag is its name with dashes
         name = str(exc).split()[0]
         print(f"{prog}: --{name.replace('_', '-')}{str(exc)[len(name):]}", file=sys.stderr)

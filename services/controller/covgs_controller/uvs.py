@@ -65,7 +65,8 @@ Options, off by default (the README has what they did in the learned trials): a 
 deadband (``deadband_k``: each component shrunk towards zero by k robust standard deviations
 of its recent innovations, :func:`shrink`, for the law, the progress tests and convergence),
 smaller probes for the re-probes (``reprobe_delta``), and no re-probe for a stall or a growth
-once |E| is under a share of where the episode began (``quiet_share``).
+once |E| is under a share of where the episode began (``quiet_share``; with ``quiet_stop``
+such a stall settles, CONVERGED, instead).
 
 The controller is driven by observations, never by a clock: :meth:`UVSController.step` takes
 one (error, joints, stamp) sample and returns one velocity command, so a lockstep plant gets
@@ -345,6 +346,11 @@ class UVSConfig:
     # down to what a learned selection's jitter leaves (a right choice may sit anywhere on the
     # face and the nail's top), and a re-probe swings the face some 40 mm off the nail. 0: off
     quiet_share: float = 0.0
+    # with quiet_share on: a stall in the quiet zone settles instead (CONVERGED, commands zero
+    # until the next episode). A learned error that has come down to a share of where it began
+    # and no longer falls is at what its jitter leaves; servoing it on moved the face off the
+    # nail as often as onto it (README). A real tolerance for an error whose floor is unknown
+    quiet_stop: bool = False
     # innovation gate: a component further than gate_abs + gate_rel |J dq| (+ the noise) from
     # what J predicts is an outlier (a selection that jumped) and the prediction stands in for
     # it, until it has been out gate_frames frames in a row (then the jump is real); 0: off
@@ -744,7 +750,15 @@ class UVSController:
         # and an error within a band's width of the noise is as far as this error goes: its
         # stall is no sign of a wrong J, nor is its growth from a least of about zero
         near_noise = cfg.deadband_k > 0 and norm <= float(np.linalg.norm(band))
-        if norm > cfg.tolerance and probing_allowed and not near_noise and not self._quiet():
+        quiet = self._quiet()
+        if quiet and stalled and cfg.quiet_stop and norm > cfg.tolerance:
+            self.phase = PHASE_CONVERGED
+            self.detail = (f"settled: |E| {self._quarter_median(newest=True):.3g} under "
+                           f"{cfg.quiet_share:g} of where the episode began "
+                           f"({self._first_norm:.3g}), and no longer falling")
+            self._settled = True
+            return np.zeros(self.n)
+        if norm > cfg.tolerance and probing_allowed and not near_noise and not quiet:
             if self._growing >= cfg.diverge_frames and norm > cfg.diverge_factor * self._best:
                 return self._start_explore((e, q), f"re-probe: error grew to {norm:.3g}")
             if stalled:

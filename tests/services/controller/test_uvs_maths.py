@@ -677,3 +677,40 @@ def test_no_reprobe_once_the_error_is_down_to_a_share_of_where_it_began(seed):
     near, every = _reprobes_near_the_goal(0.3, seed)
     assert plain_near >= 1  # the plain controller re-probes at the noise floor
     assert near == 0 and every < plain_all
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_a_stall_in_the_quiet_zone_settles_with_quiet_stop(seed):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 0.5, (4, 7))
+    ctrl = UVSController(7, UVSConfig(quiet_share=0.3, quiet_stop=True))
+    q = rng.uniform(-1.0, 1.0, 7)
+    q /= np.linalg.norm(A @ q)
+    for k in range(400):
+        noise = np.zeros(4)
+        if k >= ctrl.cfg.noise_frames:  # the biased, jumping plant of _noisy_goal_run
+            noise[:3] = rng.normal(0.0, 0.003, 3)
+            noise[3] = 0.1 + rng.normal(0.0, 0.08)
+        q = q + ctrl.step(A @ q + noise, q, k * 0.1) * 0.1
+        if ctrl.phase == "CONVERGED":
+            break
+    assert ctrl.phase == "CONVERGED" and ctrl.detail.startswith("settled"), ctrl.detail
+    assert ctrl.stats["explorations"] == 1  # no re-probe on the way down
+    assert float(np.linalg.norm((A @ q)[:3])) < 0.1  # a tenth of where it began
+    held = q.copy()
+    for k in range(400, 420):  # and it stays settled: no command until the next episode
+        assert not np.any(ctrl.step(A @ q + np.array([0.0, 0.0, 0.0, 0.3]), q, k * 0.1))
+    np.testing.assert_array_equal(q, held)
+
+
+def test_an_error_still_falling_in_the_quiet_zone_is_not_settled():
+    A = np.random.default_rng(5).normal(0.0, 0.5, (4, 7))
+    ctrl = UVSController(7, UVSConfig(quiet_share=0.3, quiet_stop=True))
+    q = np.random.default_rng(6).uniform(-1.0, 1.0, 7)
+    for k in range(300):
+        q = q + ctrl.step(A @ q, q, k * 0.1) * 0.1
+        if ctrl.phase == "CONVERGED":
+            break
+    # a clean plant converges by the tolerance, not by settling above it
+    assert ctrl.phase == "CONVERGED" and ctrl.detail.startswith("|E| <"), ctrl.detail
+    assert float(np.linalg.norm(A @ q)) < UVSConfig().tolerance
