@@ -561,11 +561,7 @@ class UVSController:
         except ExplorationFailed as exc:
             return self._fault(str(exc))
         except Settled as settled:
-            self.phase = PHASE_CONVERGED
-            self.detail = str(settled)
-            self._settled = True
-            self._explorer = None
-            return np.zeros(self.n)
+            return self._settle(str(settled))
         self.J = J
         self._J_good = J.copy()
         self.rank = task_rank(J, self.cfg.rcond)
@@ -752,12 +748,9 @@ class UVSController:
         near_noise = cfg.deadband_k > 0 and norm <= float(np.linalg.norm(band))
         quiet = self._quiet()
         if quiet and stalled and cfg.quiet_stop and norm > cfg.tolerance:
-            self.phase = PHASE_CONVERGED
-            self.detail = (f"settled: |E| {self._quarter_median(newest=True):.3g} under "
-                           f"{cfg.quiet_share:g} of where the episode began "
-                           f"({self._first_norm:.3g}), and no longer falling")
-            self._settled = True
-            return np.zeros(self.n)
+            return self._settle(f"settled: |E| {self._quarter_median(newest=True):.3g} under "
+                                f"{cfg.quiet_share:g} of where the episode began "
+                                f"({self._first_norm:.3g}), and no longer falling")
         if norm > cfg.tolerance and probing_allowed and not near_noise and not quiet:
             if self._growing >= cfg.diverge_frames and norm > cfg.diverge_factor * self._best:
                 return self._start_explore((e, q), f"re-probe: error grew to {norm:.3g}")
@@ -814,6 +807,14 @@ class UVSController:
         if len(self._recent) < cfg.stall_frames:
             return False
         return self._quarter_median(newest=True) > (1.0 - cfg.stall_drop) * self._quarter_median(newest=False)
+
+    def _settle(self, why: str) -> np.ndarray:
+        """CONVERGED above the tolerance: commands zero until the next episode."""
+        self.phase = PHASE_CONVERGED
+        self.detail = why
+        self._settled = True
+        self._explorer = None
+        return np.zeros(self.n)
 
     def _fault(self, why: str) -> np.ndarray:
         self.phase = PHASE_FAULT

@@ -599,11 +599,7 @@ def _noisy_goal_run(deadband_k: float, seed: int) -> tuple[int | None, int, floa
     q = rng.uniform(-0.3, 0.3, 7)
     first = None
     for k in range(400):
-        noise = np.zeros(4)
-        if k >= UVSConfig().noise_frames:  # still images at rest give the same selection
-            noise[:3] = rng.normal(0.0, 0.003, 3)
-            noise[3] = 0.1 + rng.normal(0.0, 0.08)
-        qdot = ctrl.step(A @ q + noise, q, k * 0.1)
+        qdot = ctrl.step(A @ q + _goal_noise(rng, k >= UVSConfig().noise_frames), q, k * 0.1)
         if first is None and ctrl.phase == "CONVERGED":
             first = k
         q = q + qdot * 0.1
@@ -643,6 +639,17 @@ def test_a_reprobe_swings_the_joints_by_reprobe_delta_the_first_exploration_by_p
     assert 0.075 <= first <= 0.105 and 0.015 <= second <= 0.021, (first, second)
 
 
+def _goal_noise(rng: np.random.Generator, moving: bool) -> np.ndarray:
+    """The error noise of :func:`_noisy_goal_run`'s plant (4,): none while still images at rest
+    give the same selection, then N(0, 0.003) on three components and 0.1 + N(0, 0.08) on the
+    fourth."""
+    noise = np.zeros(4)
+    if moving:
+        noise[:3] = rng.normal(0.0, 0.003, 3)
+        noise[3] = 0.1 + rng.normal(0.0, 0.08)
+    return noise
+
+
 def _reprobes_near_the_goal(quiet_share: float, seed: int) -> tuple[int, int]:
     """The biased, jumping plant of :func:`_noisy_goal_run`, started at |E| = 1. -> (the
     re-probes that started while |E| (the median of the last stall_frames / 4 frames) was
@@ -656,11 +663,7 @@ def _reprobes_near_the_goal(quiet_share: float, seed: int) -> tuple[int, int]:
     norms: list[float] = []
     near = 0
     for k in range(400):
-        noise = np.zeros(4)
-        if k >= cfg.noise_frames:
-            noise[:3] = rng.normal(0.0, 0.003, 3)
-            noise[3] = 0.1 + rng.normal(0.0, 0.08)
-        e = A @ q + noise
+        e = A @ q + _goal_noise(rng, k >= cfg.noise_frames)
         before = ctrl.phase
         qdot = ctrl.step(e, q, k * 0.1)
         if before == "SERVO" and ctrl.phase == "EXPLORE":
@@ -687,10 +690,7 @@ def test_a_stall_in_the_quiet_zone_settles_with_quiet_stop(seed):
     q = rng.uniform(-1.0, 1.0, 7)
     q /= np.linalg.norm(A @ q)
     for k in range(400):
-        noise = np.zeros(4)
-        if k >= ctrl.cfg.noise_frames:  # the biased, jumping plant of _noisy_goal_run
-            noise[:3] = rng.normal(0.0, 0.003, 3)
-            noise[3] = 0.1 + rng.normal(0.0, 0.08)
+        noise = _goal_noise(rng, k >= ctrl.cfg.noise_frames)  # the plant of _noisy_goal_run
         q = q + ctrl.step(A @ q + noise, q, k * 0.1) * 0.1
         if ctrl.phase == "CONVERGED":
             break

@@ -62,23 +62,23 @@ def test_held_choices_move_with_the_image_and_are_forgotten_when_lost() -> None:
 def test_a_smoothed_choice_averages_keypoint_jumps_and_keeps_up_with_the_motion() -> None:
     rng = np.random.default_rng(1)
 
-    def run(smooth: float, step: float) -> tuple[np.ndarray, np.ndarray]:
+    def run(smooth: float, step: float) -> np.ndarray:
         """A choice moving ``step`` px a frame, picked each frame as a keypoint up to 4 px off
         it; the flow follows the motion exactly. Returns the outputs' offsets from the true
-        pixels and the true pixels."""
+        pixels after the first 10 frames."""
         vf = VoteFilter(decay=0.8, radius=8.0, smooth=smooth)
-        offsets, truth = [], A.copy()
+        offsets = []
         shift = np.array([step, 0.0])
         for t in range(60):
             truth = A + t * shift
             pick = truth + rng.uniform(-4.0, 4.0, truth.shape)
             out = vf.update(pick, lambda p: np.asarray(p) + shift)
             offsets.append(out - truth)
-        return np.array(offsets[10:]), truth
+        return np.array(offsets[10:])
 
     for step in (0.0, 4.0):
-        raw, _ = run(0.0, step)
-        smoothed, _ = run(0.8, step)
+        raw = run(0.0, step)
+        smoothed = run(0.8, step)
         # the picks' own pixels jump by up to 8 px between frames; the blend's much less,
         assert np.abs(np.diff(raw, axis=0)).mean() > 3.0 * np.abs(np.diff(smoothed, axis=0)).mean()
         # and it stays on the moving choice: no lag behind the motion the flow carries
