@@ -139,12 +139,23 @@ class ModelConfig:
     # the robot's grey flange and orange links for a head (hammer A, C: half and a third of the
     # wrong tool choices on an evaluation video lay on the robot). 0: the mask is ignored
     self_mask: float = 1.0
+    # run time, >= 0: each line-to-line tool line is scored down by this many logits times
+    # min((d / couple_radius)^2, 9), d the distance (px, 640 x 480 view) from this frame's
+    # point-to-point tool pick to the line's segment. Why: the tool lines the training labels
+    # lie along the goal axis within label_axis_len_px of the goal point at a
+    # demonstration's end, where the tool point sits on that goal point; the tool is rigid,
+    # so the right tool line lies near the right tool point in every frame (on the head, by
+    # the face), and the ones far from it lie on the robot, the handle or the background.
+    # Needs a point-to-point constraint before the line's in the task. 0: off
+    couple: float = 0.0
+    couple_radius: float = 32.0  # px, 640 x 480 view; capped at three times it (about a head)
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
-            "vote_smooth", "target_vote", "target_hold", "target_hold_arm", "self_mask")
+            "vote_smooth", "target_vote", "target_hold", "target_hold_arm", "self_mask",
+            "couple", "couple_radius")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -169,8 +180,8 @@ def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
                              f"got {value!r}")
         if key == "vote_smooth" and v >= 1:
             raise ValueError(f"vote_smooth must be < 1 (the followed pixels' share), got {value!r}")
-        if key == "vote_radius" and v <= 0:
-            raise ValueError(f"vote_radius must be > 0, got {value!r}")
+        if key in ("vote_radius", "couple_radius") and v <= 0:
+            raise ValueError(f"{key} must be > 0, got {value!r}")
         setattr(new, key, v)
     return new
 
@@ -454,6 +465,7 @@ class TaskModel:
             image = line_image_tensor(feats.line_image)
         out: list[Selection] = []
         picks: list[_Pick | None] = []
+        tool_point: np.ndarray | None = None  # (2,) this frame's point-to-point tool pick
         # one architecture for every constraint (build_functions): one conversion of the patches
         images = self._fns[0].prepare_patches(patches) if len(self._fns) else patches
         for ci, (c, fn) in enumerate(zip(self.task.constraints, self._fns, strict=True)):
@@ -485,6 +497,12 @@ class TaskModel:
                         < self.cfg.stick_moved * _px_scale(feats):
                     shared[:, 0] = 0.0
                 b = b + self.cfg.stick * torch.from_numpy(shared.sum(axis=1))
+            if self.cfg.couple > 0 and c.kind == "line_to_line" and tool_point is not None:
+                tool_xy = feats.xy[cand.inst[:, list(groups[0])]]
+                gap = segment_point_distance(tool_xy[:, 0], tool_xy[:, 1], tool_point)
+                radius = self.cfg.couple_radius * _px_scale(feats)
+                penalty = np.minimum((gap / radius) ** 2, 9.0)
+                b = b - self.cfg.couple * torch.from_numpy(penalty.astype(np.float32))
             p = torch.softmax(b, dim=0)
             top = torch.topk(p, min(top_p, len(p))).indices.numpy()
             inst = cand.inst[top]
@@ -493,6 +511,8 @@ class TaskModel:
             if voted is not None:
                 px = px.copy()
                 px[0] = voted
+            if c.kind == "point_to_point" and tool_point is None:
+                tool_point = px[0, groups[0][0]]
             out.append(Selection(c, camera, inst, px, p[top].numpy().astype(np.float64),
                                  z[top].numpy(), c.error(px), len(b)))
             picks.append(_next_pick(feats.xy[inst[0]], inst[0], followed, groups))
@@ -559,6 +579,20 @@ def _next_pick(xy: np.ndarray, inst: np.ndarray, followed: tuple[np.ndarray, _Pi
                 pick.origin[list(g)] = before.origin[list(g)]
                 pick.moved[list(g)] = before.moved[list(g)]
     return pick
+
+
+def segment_point_distance(a: np.ndarray, b: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Distance of ``point`` to each segment from ``a[i]`` to ``b[i]``, in the pixels' unit
+    (to the nearer end where the point lies beyond one).
+
+    Shapes: a, b (n, 2); point (2,) -> (n,).
+    """
+    a = np.asarray(a, np.float64)
+    ab = np.asarray(b, np.float64) - a
+    ap = np.asarray(point, np.float64) - a
+    length2 = (ab * ab).sum(axis=-1)
+    t = np.clip((ap * ab).sum(axis=-1) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    return np.linalg.norm(ap - t[:, None] * ab, axis=-1)
 
 
 def _px_scale(feats: Features) -> float:
