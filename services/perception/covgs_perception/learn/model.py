@@ -46,6 +46,7 @@ from typing import Any, cast
 import cv2
 import numpy as np
 import torch
+from covgs_shared import geometry
 from covgs_shared.messages import ConstraintBlock
 from covgs_shared.task import ConstraintSpec, TaskSpec
 
@@ -499,7 +500,7 @@ class TaskModel:
                 b = b + self.cfg.stick * torch.from_numpy(shared.sum(axis=1))
             if self.cfg.couple > 0 and c.kind == "line_to_line" and tool_point is not None:
                 tool_xy = feats.xy[cand.inst[:, list(groups[0])]]
-                gap = segment_point_distance(tool_xy[:, 0], tool_xy[:, 1], tool_point)
+                gap = geometry.point_to_segment_distance(tool_point, tool_xy[:, 0], tool_xy[:, 1])
                 radius = self.cfg.couple_radius * _px_scale(feats)
                 penalty = np.minimum((gap / radius) ** 2, 9.0)
                 b = b - self.cfg.couple * torch.from_numpy(penalty.astype(np.float32))
@@ -579,20 +580,6 @@ def _next_pick(xy: np.ndarray, inst: np.ndarray, followed: tuple[np.ndarray, _Pi
                 pick.origin[list(g)] = before.origin[list(g)]
                 pick.moved[list(g)] = before.moved[list(g)]
     return pick
-
-
-def segment_point_distance(a: np.ndarray, b: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """Distance of ``point`` to each segment from ``a[i]`` to ``b[i]``, in the pixels' unit
-    (to the nearer end where the point lies beyond one).
-
-    Shapes: a, b (n, 2); point (2,) -> (n,).
-    """
-    a = np.asarray(a, np.float64)
-    ab = np.asarray(b, np.float64) - a
-    ap = np.asarray(point, np.float64) - a
-    length2 = (ab * ab).sum(axis=-1)
-    t = np.clip((ap * ab).sum(axis=-1) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
-    return np.linalg.norm(ap - t[:, None] * ab, axis=-1)
 
 
 def _px_scale(feats: Features) -> float:

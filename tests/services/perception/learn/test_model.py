@@ -14,8 +14,8 @@ from covgs_perception.learn.model import (
     ensemble,
     feature_tensors,
     load_model,
-    segment_point_distance,
 )
+from covgs_shared import geometry
 from covgs_shared.task import load_task
 from synth import SynthDataset
 
@@ -323,14 +323,6 @@ def test_the_target_hold_keeps_the_targets_choice_while_the_tool_is_near_it() ->
     assert all(np.array_equal(t, nail) for t in targets(40.0, near, before=near))
 
 
-def test_segment_point_distance_is_to_the_nearer_end_beyond_the_segment() -> None:
-    a = np.array([[0.0, 0.0], [10.0, 0.0], [2.0, 2.0]])
-    b = np.array([[10.0, 0.0], [0.0, 0.0], [2.0, 2.0]])  # either way round; a point
-    for point, want in (((5.0, 3.0), [3.0, 3.0, 10 ** 0.5]),
-                        ((20.0, -4.0), [116 ** 0.5] * 2 + [360 ** 0.5])):
-        np.testing.assert_allclose(segment_point_distance(a, b, np.array(point)), want)
-
-
 def test_the_coupling_scores_down_tool_lines_that_miss_the_tool_point() -> None:
     img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
 
@@ -342,7 +334,7 @@ def test_the_coupling_scores_down_tool_lines_that_miss_the_tool_point() -> None:
         pp, ll = m.select_features(m.features(img, "cam0", 1.0), "cam0", top_p=10_000)
         assert (pp.constraint.kind, ll.constraint.kind) == ("point_to_point", "line_to_line")
         tool = pp.pixels[0, 0]
-        return tool, segment_point_distance(ll.pixels[:, 0], ll.pixels[:, 1], tool)
+        return tool, geometry.point_to_segment_distance(tool, ll.pixels[:, 0], ll.pixels[:, 1])
 
     tool, free = select(0.0)
     tool_coupled, coupled = select(50.0)
