@@ -79,6 +79,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--quiet-stop", action=argparse.BooleanOptionalAction, default=d.quiet_stop,
                    help="with --quiet-share: a stall under that share settles (CONVERGED, held "
                         "until the next episode) instead of servoing on")
+    p.add_argument("--budget", type=float, default=d.budget,
+                   help="episode budget (s of observation stamps): once spent, go back to the "
+                        "joints where the median |E| over --best-window servo frames was least "
+                        "and settle there (CONVERGED; 0: off)")
+    p.add_argument("--best-window", type=int, default=d.best_window,
+                   help="consecutive servo frames whose median |E| --budget minimises")
     p.add_argument("--deadband-k", type=float, default=d.deadband_k,
                    help="each error component is shrunk towards zero by this many robust standard "
                         "deviations of its recent innovations, for the law, the progress tests "
@@ -116,7 +122,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
                         backtrack=ns.backtrack, trust_ref=ns.trust_ref,
                         secant_skips_jumps=ns.secant_skips_jumps, settle_share=ns.settle_share,
                         quiet_share=ns.quiet_share, quiet_stop=ns.quiet_stop,
-                        deadband_k=ns.deadband_k)
+                        deadband_k=ns.deadband_k, budget=ns.budget,
+                        best_window=ns.best_window)
     except ValueError as exc:  # the field's flag is its name with dashes
         name = str(exc).split()[0]
         print(f"{prog}: --{name.replace('_', '-')}{str(exc)[len(name):]}", file=sys.stderr)

@@ -68,6 +68,16 @@ smaller probes for the re-probes (``reprobe_delta``), and no re-probe for a stal
 once |E| is under a share of where the episode began (``quiet_share``; with ``quiet_stop``
 such a stall settles, CONVERGED, instead).
 
+5. Optionally (``budget``, seconds of the episode's observation stamps) the episode ends by
+   going back to the joints ``q*`` where the error, smoothed, was least, and staying there
+   (CONVERGED, commands zero until the next episode)::
+
+       q* = q_{k - W/2},  k = argmin_k median(||E_{k-W+1}||, ..., ||E_k||)
+
+   over windows of W = ``best_window`` consecutive servo frames, the measured errors (not the
+   gate's stand-ins). A learned error never reaches the tolerance; this returns the best
+   iterate, as a line search does, instead of wherever the time limit finds the arm.
+
 The controller is driven by observations, never by a clock: :meth:`UVSController.step` takes
 one (error, joints, stamp) sample and returns one velocity command, so a lockstep plant gets
 exactly one command per frame.
@@ -351,6 +361,18 @@ class UVSConfig:
     # and no longer falls is at what its jitter leaves; servoing it on moved the face off the
     # nail as often as onto it (README). A real tolerance for an error whose floor is unknown
     quiet_stop: bool = False
+    # an episode budget in seconds of observation stamps (frames x period without them): once
+    # spent, the arm goes back to the joints where the median |E| of best_window consecutive
+    # servo frames was least, and settles there (CONVERGED, commands zero until the next
+    # episode). A learned error never reaches the tolerance, so without a budget a trial ends
+    # wherever its time limit finds the arm, often in a re-probe's swing; the best iterate is
+    # what a line search would return. 0: off
+    budget: float = 0.0
+    best_window: int = 9
+    # a return is done when every joint is within finish_reach (rad) of its target, or after
+    # finish_frames frames
+    finish_reach: float = 0.005
+    finish_frames: int = 40
     # innovation gate: a component further than gate_abs + gate_rel |J dq| (+ the noise) from
     # what J predicts is an outlier (a selection that jumped) and the prediction stands in for
     # it, until it has been out gate_frames frames in a row (then the jump is real); 0: off
@@ -394,11 +416,12 @@ class UVSConfig:
             raise ValueError(f"broyden_alpha must be in (0, 1], got {self.broyden_alpha}")
         if self.reprobe_delta < 0:
             raise ValueError(f"reprobe_delta must be >= 0, got {self.reprobe_delta}")
-        for name in ("probe_frames", "noise_frames", "gate_window"):
+        for name in ("probe_frames", "noise_frames", "gate_window", "best_window",
+                     "finish_frames"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k", "backtrack", "trust_ref",
-                     "settle_share", "quiet_share", "deadband_k"):
+                     "settle_share", "quiet_share", "deadband_k", "budget", "finish_reach"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -490,6 +513,14 @@ class UVSController:
         # quiet_share)
         self._first_norm = math.nan
         self._settled = False  # settled (settle_share): CONVERGED, commands zero until reset
+        # the budget: the episode's clock, and the least median |E| over best_window
+        # consecutive servo frames with the joints at the window's middle frame
+        self._t0: float | None = None
+        self._frames = 0
+        self._window: deque[tuple[float, np.ndarray]] = deque(maxlen=self.cfg.best_window)
+        self._best_median = math.inf
+        self._q_best_median: np.ndarray | None = None
+        self._finisher: Generator[np.ndarray, Obs, None] | None = None
 
     @property
     def condition(self) -> float:
@@ -500,6 +531,13 @@ class UVSController:
     def least(self) -> tuple[float, np.ndarray | None]:
         """The least (gated) |E| servoing reached in this episode, and the joints it was at."""
         return self._least, None if self._q_least is None else self._q_least.copy()
+
+    @property
+    def best_median(self) -> tuple[float, np.ndarray | None]:
+        """The least median |E| over ``best_window`` consecutive servo frames, and the joints
+        at that window's middle frame (where :attr:`UVSConfig.budget` returns)."""
+        q = None if self._q_best_median is None else self._q_best_median.copy()
+        return self._best_median, q
 
     @property
     def period(self) -> float:
@@ -518,6 +556,15 @@ class UVSController:
         self.error_norm = float(np.linalg.norm(e))
         if self.phase == PHASE_FAULT or self._settled:
             return np.zeros(self.n)
+        self._frames += 1
+        clock = float(t) if t is not None else self._frames * self.cfg.period
+        if self._t0 is None:
+            self._t0 = clock
+        if self._finisher is not None:
+            return self._limit(self._finish_step((e, q)), q)
+        if self.cfg.budget > 0 and clock - self._t0 >= self.cfg.budget:
+            spent = f"budget of {self.cfg.budget:g} s spent ({clock - self._t0:.3g} s)"
+            return self._limit(self._start_finish((e, q), spent), q)
         if self.m is not None and e.shape[0] != self.m:
             self._prev = None
             self.J = self._J_good = None
@@ -533,10 +580,54 @@ class UVSController:
             qdot = self._servo_step(e, q)
         return self._limit(qdot, q)
 
+    # -- the budget
+    def _start_finish(self, obs: Obs, why: str) -> np.ndarray:
+        if self.phase == PHASE_CONVERGED:  # within the tolerance: there is no better place
+            return self._settle(f"settled: {why}, converged")
+        if self._q_best_median is None:  # no servo window yet: nothing to go back to
+            return self._settle(f"settled: {why}, before {self.cfg.best_window} servo frames")
+        self._explorer = None
+        self.detail = (f"{why}: back to where the median |E| was least "
+                       f"({self._best_median:.3g})")
+        self._finisher = self._finish(obs, self._q_best_median)
+        return self._finish_step(None)
+
+    def _finish(self, obs: Obs, target: np.ndarray) -> Generator[np.ndarray, Obs, None]:
+        """Drive to ``target`` (within ``finish_reach`` or for ``finish_frames`` frames)."""
+        for _ in range(self.cfg.finish_frames):
+            gap = target - obs[1]
+            if float(np.max(np.abs(gap))) <= self.cfg.finish_reach:
+                return
+            obs = yield self.cfg.probe_gain * gap / self.period
+
+    def _finish_step(self, obs: Obs | None) -> np.ndarray:
+        """The return's next command (``obs`` None: its first, from the observation it began
+        with); settles once there."""
+        assert self._finisher is not None
+        try:
+            return next(self._finisher) if obs is None else self._finisher.send(obs)
+        except StopIteration:
+            self._finisher = None
+            return self._settle(f"settled: {self.detail}")
+
+    def _track_best_median(self, norm: float, q: np.ndarray) -> None:
+        self._window.append((norm, q.copy()))
+        if len(self._window) < self.cfg.best_window:
+            return
+        median = float(np.median([n for n, _ in self._window]))
+        if median < self._best_median:
+            self._best_median = median
+            self._q_best_median = self._window[len(self._window) // 2][1].copy()
+
     # -- exploration
     def _start_explore(self, obs: Obs, why: str) -> np.ndarray:
+        self._window.clear()  # the window spans consecutive servo frames only
         if self._explorations >= self.cfg.max_explorations:
-            return self._fault(f"gave up after {self._explorations} explorations ({why})")
+            gave_up = f"gave up after {self._explorations} explorations ({why})"
+            if self.cfg.budget > 0 and self._q_best_median is not None:
+                # an episode with a budget ends at its best iterate either way
+                return self._start_finish(obs, gave_up)
+            return self._fault(gave_up)
         self._explorations += 1
         self.stats["explorations"] += 1
         self.phase = PHASE_EXPLORE
@@ -694,6 +785,7 @@ class UVSController:
         assert self.J is not None and self._J_good is not None
         raw_norm = self.error_norm
         raw = e
+        self._track_best_median(raw_norm, q)  # what was measured, not the gate's stand-ins
         e = self._gate(e, q)
         band = self._deadband(e.shape[0])  # zeros without the deadband
         if self._prev is not None:

@@ -411,7 +411,8 @@ def test_jitter_in_every_frame_widens_the_gate_instead_of_being_gated():
 
 def test_the_config_refuses_settings_that_cannot_work_naming_the_field():
     for bad, name in ((dict(broyden_alpha=0.0), "broyden_alpha"), (dict(probe_frames=0), "probe_frames"),
-                      (dict(gate_frames=-1), "gate_frames"), (dict(gate_rel=-0.5), "gate_rel")):
+                      (dict(gate_frames=-1), "gate_frames"), (dict(gate_rel=-0.5), "gate_rel"),
+                      (dict(budget=-1.0), "budget"), (dict(best_window=0), "best_window")):
         with pytest.raises(ValueError, match=name):
             UVSConfig(**bad)
     assert UVSConfig(gate_frames=0, probe_frames=1).gate_frames == 0  # the gate off is fine
@@ -714,3 +715,61 @@ def test_an_error_still_falling_in_the_quiet_zone_is_not_settled():
     # a clean plant converges by the tolerance, not by settling above it
     assert ctrl.phase == "CONVERGED" and ctrl.detail.startswith("|E| <"), ctrl.detail
     assert float(np.linalg.norm(A @ q)) < UVSConfig().tolerance
+
+
+def _budget_run(budget: float, seed: int) -> tuple[UVSController, list[float], np.ndarray]:
+    """:func:`_noisy_goal_run`'s biased, jumping plant from |E| = 1 for 40 s. -> (controller,
+    the three quiet components' true |A q| after each frame, the last q)."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 0.5, (4, 7))
+    ctrl = UVSController(7, UVSConfig(budget=budget))
+    q = rng.uniform(-1.0, 1.0, 7)
+    q /= np.linalg.norm(A @ q)
+    truths = []
+    for k in range(400):
+        q = q + ctrl.step(A @ q + _goal_noise(rng, k >= ctrl.cfg.noise_frames), q, k * 0.1) * 0.1
+        truths.append(float(np.linalg.norm((A @ q)[:3])))
+    return ctrl, truths, q
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_a_spent_budget_goes_back_to_where_the_smoothed_error_was_least_and_stays(seed):
+    plain, plain_truths, _ = _budget_run(0.0, seed)
+    ctrl, truths, q = _budget_run(30.0, seed)
+    assert plain.phase != "CONVERGED"  # the plain controller is still probing at 40 s
+    assert ctrl.phase == "CONVERGED" and ctrl.detail.startswith("settled: budget"), ctrl.detail
+    _, q_best = ctrl.best_median
+    assert q_best is not None
+    assert float(np.max(np.abs(q - q_best))) <= ctrl.cfg.finish_reach
+    assert max(truths[-80:]) == min(truths[-80:])  # still from 32 s on
+    # where the smoothed error was least, the face is on the goal; the plain arm swings off it
+    assert truths[-1] < 0.05 and truths[-1] < 0.5 * max(plain_truths[-100:])
+
+
+def test_a_budget_spent_within_the_tolerance_settles_where_it_is():
+    A = np.random.default_rng(5).normal(0.0, 0.5, (4, 7))
+    ctrl = UVSController(7, UVSConfig(budget=20.0))
+    q = np.random.default_rng(6).uniform(-1.0, 1.0, 7)
+    converged_at = None
+    for k in range(300):
+        q = q + ctrl.step(A @ q, q, k * 0.1) * 0.1
+        if converged_at is None and ctrl.phase == "CONVERGED":
+            converged_at = q.copy()
+    assert converged_at is not None
+    assert ctrl.detail.startswith("settled: budget") and ctrl.detail.endswith("converged")
+    assert float(np.linalg.norm(A @ q)) < UVSConfig().tolerance
+
+
+def test_with_a_budget_running_out_of_explorations_ends_at_the_best_iterate_not_a_fault():
+    rng = np.random.default_rng(11)
+    A = rng.normal(0.0, 0.5, (4, 7))
+    ctrl = UVSController(7, UVSConfig(budget=1000.0, max_explorations=1))
+    q = rng.uniform(-1.0, 1.0, 7)
+    q /= np.linalg.norm(A @ q)
+    for k in range(400):
+        q = q + ctrl.step(A @ q + _goal_noise(rng, k >= ctrl.cfg.noise_frames), q, k * 0.1) * 0.1
+        if ctrl.phase in ("CONVERGED", "FAULT"):
+            break
+    assert ctrl.phase == "CONVERGED" and "gave up after 1 explorations" in ctrl.detail, ctrl.detail
+    q_best = ctrl.best_median[1]
+    assert q_best is not None and float(np.max(np.abs(q - q_best))) <= ctrl.cfg.finish_reach
