@@ -9,7 +9,9 @@ no errors, so no error source runs). A trial:
 
 0. (once, with an error source) reset until the source answers a frame: a subscriber's token
    can be visible before the publishers route to it, and a lockstep frame is sent only once;
-1. start the controller process and wait for its token ``covgs/alive/controller/<id>``;
+1. (with an error source) wait until the source has answered the newest frame, so that the
+   last trial's last error cannot reach the new controller; start the controller process and
+   wait for its token ``covgs/alive/controller/<id>``;
 2. ``sim/reset`` with ``{"seed", "hammer"}``: a new random grasp; the reply is the first Truth;
 3. watch ``sim/truth``, ``controller/state``, the errors and the commands until the controller
    reports CONVERGED or FAULT, or ``--max-sim-time`` (60 s) of simulated time has passed (a
@@ -139,12 +141,25 @@ METHODS = {
 }
 
 
+def trial_budget(ns: argparse.Namespace) -> float:
+    """The controller's ``--budget`` (s): ``--budget``, or by default ``--budget-margin`` less
+    than ``--max-sim-time`` (the return to the best iterate takes a few frames); 0: none."""
+    budget = getattr(ns, "budget", None)
+    if budget is None:
+        return max(float(ns.max_sim_time) - float(getattr(ns, "budget_margin", 1.0)), 0.0)
+    return float(budget)
+
+
 def controller_argv(ns: argparse.Namespace, hammer: str, instance: str, session: list[str]) -> list[str]:
     """The per-trial controller process; ``{hammer}`` in ``--method-arg`` is the trial's hammer."""
     m = METHODS[ns.method]
     extra = [a.replace("{hammer}", hammer) for a in ns.method_arg]
     if m.name == "uvs":
+        # the trial's time limit is the controller's budget (a --controller-arg=--budget after
+        # it wins): it ends the trial at its best iterate, not wherever the limit finds the arm
+        budget = trial_budget(ns)
         return _covgs(*m.command, "--errors", ns.errors, "--instance", instance,
+                      *([f"--budget={budget:g}"] if budget > 0 else []),
                       *ns.controller_arg, *extra, *session)
     return _covgs(*m.command, "--instance", instance, *extra, *session)
 
@@ -545,9 +560,25 @@ class TrialRunner:
             self.services.check(self.ns.errors)
         raise RuntimeError(f"the error source answered no frame in {timeout:.0f} s")
 
+    def drain(self) -> bool:
+        """Before a trial's controller starts: wait (up to ``--error-wait``) until the error
+        source has answered the newest frame. The last trial's last error may still be on its
+        way (a slow source on a loaded machine); the new controller would take it for its
+        first frame and command a probe, which the lockstep sim, reset meanwhile, turns into a
+        step of the new episode: the trial is then not the one its seed names. -> drained."""
+        if not self.method.needs_errors:
+            return True
+
+        def answered() -> bool:
+            t = self.watch.latest_truth
+            return t is None or self.watch.last_error_seq >= t.frame_id
+
+        return bool(self.watch.wait(answered, self.ns.error_wait))
+
     def run_trial(self, hammer: str, trial: int, seed: int) -> TrialResult:
         ns = self.ns
         name = f"ctl-{hammer}-{trial}-{uuid.uuid4().hex[:4]}"
+        self.drain()
         self.services.start("controller", controller_argv(ns, hammer, name, self.args.to_argv()))
         wall0 = time.monotonic()
         self._kicks = 0
@@ -659,6 +690,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="trial t of hammer h uses seed + 1000 h + t")
     p.add_argument("--period", type=float, default=0.1, help="the lockstep sim's control period (s)")
     p.add_argument("--max-sim-time", type=float, default=60.0, help="simulated seconds per trial")
+    p.add_argument("--budget", type=float, default=None,
+                   help="the UVS controller's episode budget (s): once spent, it goes back to "
+                        "where its smoothed |E| was least and settles (default: --max-sim-time "
+                        "less --budget-margin; 0: none, the trial ends at the limit)")
+    p.add_argument("--budget-margin", type=float, default=1.0,
+                   help="the default budget's margin under --max-sim-time (s)")
     p.add_argument("--max-wall", type=float, default=300.0, help="wall-clock bound per trial (s)")
     p.add_argument("--max-angle", type=float, default=10.0, help="success: head axis within this (deg)")
     p.add_argument("--kick-after", type=float, default=1.0,
@@ -683,6 +720,10 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
     if not method.needs_errors and (ns.controller_arg or ns.source_arg):
         parser.error(f"--method {ns.method} runs no covgs controller and no error source: "
                      "give its flags with --method-arg")
+    if ns.budget is not None and ns.budget < 0:
+        parser.error(f"--budget must be >= 0, got {ns.budget:g}")
+    if ns.budget_margin < 0:
+        parser.error(f"--budget-margin must be >= 0, got {ns.budget_margin:g}")
     if method.needs_errors and ns.errors == "perception" and not ns.model:
         parser.error("--errors perception needs --model M")
     hammers = [h.strip() for h in ns.hammers.split(",") if h.strip()]
@@ -766,6 +807,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
                    "cameras_file": cameras_file, "hammers": hammers, "trials": ns.trials,
                    "seed": ns.seed, "period": ns.period, "max_sim_time": ns.max_sim_time,
                    "max_angle_deg": ns.max_angle, "controller_args": ns.controller_arg,
+                   "budget": trial_budget(ns) if ns.method == "uvs" else None,
                    "wall_time": time.monotonic() - t_start, "logs": str(log_dir)},
         "results": results,
     }

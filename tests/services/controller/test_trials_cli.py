@@ -159,6 +159,29 @@ def test_baseline_methods_take_their_flags_from_method_arg(tmp_path):
                          "--mode", "client"]
 
 
+def test_the_controller_gets_the_trial_time_limit_as_its_budget_unless_told_otherwise():
+    from argparse import Namespace
+
+    from covgs_controller.trials import build_parser, controller_argv
+
+    def argv(*flags: str) -> list[str]:
+        ns = build_parser("t").parse_args(["--errors", "perception", "--model", "m.pt", *flags])
+        return controller_argv(ns, "B", "ctl-1", [])
+
+    assert "--budget=29" in argv("--max-sim-time", "30")
+    assert "--budget=27.5" in argv("--max-sim-time", "30", "--budget-margin", "2.5")
+    assert "--budget=12" in argv("--budget", "12")
+    assert not any(a.startswith("--budget") for a in argv("--budget", "0"))
+    # a controller flag comes after, so it wins (argparse keeps the last)
+    mine = argv("--controller-arg=--budget=5")
+    assert mine.index("--budget=5") > mine.index("--budget=59")
+    replay = Namespace(method="replay", method_arg=[], controller_arg=[], errors="oracle")
+    assert not any(a.startswith("--budget") for a in controller_argv(replay, "B", "c", []))
+    run = subprocess.run(covgs_cmd("eval", "trials", "--budget", "-1"), capture_output=True,
+                         text=True, timeout=60)
+    assert run.returncode == 2 and "--budget must be >= 0" in run.stderr
+
+
 @pytest.mark.slow
 def test_trials_with_trajectory_replay_instead_of_the_controller(tmp_path):
     """--method replay: the baseline process replaces the controller; no error source runs."""
@@ -200,3 +223,47 @@ def test_a_trial_stopped_by_the_time_limit_is_judged_on_its_last_frame_within_it
     truths = {k: at(k, 5.0 + 0.1 * (k - 100)) for k in range(90, 402)}  # 90..99: the trial before
     assert last_in_time(truths, t0, 30.0).frame_id == 400  # 30.0 s in; 401 is 30.1 s
     assert last_in_time({k: truths[k] for k in range(90, 100)}, t0, 30.0) is None
+
+
+def test_a_trial_waits_for_the_last_error_in_flight_before_its_controller_starts():
+    """The last trial's last error must not reach the next trial's controller (it would
+    command a probe that the reset sim turns into a step of the new episode)."""
+    import threading
+    import time
+    from argparse import Namespace
+    from types import SimpleNamespace
+
+    from covgs_controller.trials import METHODS, TrialRunner
+
+    class FakeWatch:
+        def __init__(self) -> None:
+            self.cond = threading.Condition()
+            self.latest_truth = SimpleNamespace(frame_id=296)
+            self.last_error_seq = 295
+
+        def wait(self, pred, timeout):
+            deadline = time.monotonic() + timeout
+            with self.cond:
+                while not pred() and time.monotonic() < deadline:
+                    self.cond.wait(0.05)
+                return pred()
+
+    runner = object.__new__(TrialRunner)
+    runner.ns = Namespace(error_wait=5.0)
+    runner.method = METHODS["uvs"]
+    runner.watch = watch = FakeWatch()
+
+    def answer() -> None:
+        time.sleep(0.3)
+        with watch.cond:
+            watch.last_error_seq = 296
+            watch.cond.notify_all()
+
+    threading.Thread(target=answer, daemon=True).start()
+    t0 = time.monotonic()
+    assert runner.drain() and time.monotonic() - t0 >= 0.25
+    runner.ns = Namespace(error_wait=0.2)
+    watch.latest_truth = SimpleNamespace(frame_id=300)  # a frame whose error never comes
+    assert not runner.drain()
+    runner.method = METHODS["replay"]  # no error source: nothing to wait for
+    assert runner.drain()
