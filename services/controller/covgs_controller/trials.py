@@ -656,7 +656,9 @@ class TrialRunner:
 
 def summarise(method: str, hammer: str, cameras: str, results: list[TrialResult]) -> dict[str, Any]:
     ok = [r for r in results if r.success]
-    conv = [float(r.steps) for r in results if r.phase == "CONVERGED"]
+    # within the tolerance: a controller that settled above it (a spent budget) did not converge
+    conv = [float(r.steps) for r in results
+            if r.phase == "CONVERGED" and not r.detail.startswith("settled")]
     return {
         "method": method, "hammer": hammer, "cameras": cameras, "trials": len(results),
         "successes": len(ok), "success_rate": len(ok) / len(results) if results else math.nan,
@@ -793,7 +795,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
             results.append(summary)
             print(f"{hammer}: success {summary['successes']}/{summary['trials']} "
                   f"({100 * summary['success_rate']:.0f}%), met the test on the way "
-                  f"{summary['reached']}/{summary['trials']}, median steps "
+                  f"{summary['reached']}/{summary['trials']}, median steps to converge "
                   f"{summary['steps_to_converge']['median']}", flush=True)
     finally:
         if runner is not None:
