@@ -512,7 +512,8 @@ class UVSController:
         # |E| where the episode began, the median of its first still frames (settle_share,
         # quiet_share)
         self._first_norm = math.nan
-        self._settled = False  # settled (settle_share): CONVERGED, commands zero until reset
+        # settled (budget, quiet_stop, settle_share): CONVERGED, commands zero until reset
+        self._settled = False
         # the budget: the episode's clock, and the least median |E| over best_window
         # consecutive servo frames with the joints at the window's middle frame
         self._t0: float | None = None
@@ -594,11 +595,8 @@ class UVSController:
 
     def _finish(self, obs: Obs, target: np.ndarray) -> Generator[np.ndarray, Obs, None]:
         """Drive to ``target`` (within ``finish_reach`` or for ``finish_frames`` frames)."""
-        for _ in range(self.cfg.finish_frames):
-            gap = target - obs[1]
-            if float(np.max(np.abs(gap))) <= self.cfg.finish_reach:
-                return
-            obs = yield self.cfg.probe_gain * gap / self.period
+        yield from self._move_to(target, obs, reach=self.cfg.finish_reach,
+                                 frames=self.cfg.finish_frames)
 
     def _finish_step(self, obs: Obs | None) -> np.ndarray:
         """The return's next command (``obs`` None: its first, from the observation it began
@@ -722,11 +720,15 @@ class UVSController:
             raise ExplorationFailed("no joint changes the error above the noise level")
         return J, obs
 
-    def _move_to(self, target: np.ndarray, obs: Obs,
-                 delta: float) -> Generator[np.ndarray, Obs, Obs]:
-        """Drive all controlled joints to ``target``; returns the first observation there."""
-        reach = max(self.cfg.probe_reach * delta, 1e-3)
-        for _ in range(self.cfg.move_max_frames):
+    def _move_to(self, target: np.ndarray, obs: Obs, delta: float = 0.0, *,
+                 reach: float | None = None, frames: int | None = None
+                 ) -> Generator[np.ndarray, Obs, Obs]:
+        """Drive all controlled joints to ``target``; returns the first observation there
+        (within ``reach``, by default ``probe_reach`` of the probe size ``delta``), or the last
+        after ``frames`` (default ``move_max_frames``)."""
+        if reach is None:
+            reach = max(self.cfg.probe_reach * delta, 1e-3)
+        for _ in range(self.cfg.move_max_frames if frames is None else frames):
             gap = target - obs[1]
             if float(np.max(np.abs(gap))) <= reach:
                 return obs
