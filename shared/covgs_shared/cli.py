@@ -38,6 +38,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 EVALS: dict[str, tuple[str, str]] = {
     "selection": ("covgs_perception.learn.evaluate:selection_main", "Acc/ConAcc of selection on videos"),
     "trials": ("covgs_controller.trials:main", "robot trials with random grasps"),
+    "budget-replay": ("covgs_controller.budget_replay:main",
+                      "the controller's --budget replayed on trial records made without it"),
     "labels": ("covgs_perception.learn.label_report:labels_main",
                "the demonstrations' training labels against the truth"),
     "self-mask": ("covgs_perception.learn.self_mask_eval:main",

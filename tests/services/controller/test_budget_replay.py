@@ -1,0 +1,85 @@
+"""The budget replay: which frame a budget would have returned to, from a record alone."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+from covgs_controller.budget_replay import best_window_frame, replay_trial
+from covgs_controller.uvs import UVSConfig, UVSController
+
+from tests.conftest import covgs_cmd
+from tests.services.controller.test_uvs_maths import _goal_noise
+
+
+def test_the_window_of_least_median_error_wins_and_its_middle_frame_is_returned():
+    norms: list[float | None] = [1.0] * 30
+    norms[10:15] = [0.1] * 5  # a dip while servoing
+    norms[22:27] = [0.01] * 5  # a deeper one, but an exploration runs through it
+    phases = ["SERVO"] * 30
+    phases[24] = "EXPLORE"
+    # the first window whose median is the least: frames 8-12, three of them in the dip (the
+    # live controller keeps the first of equal medians too)
+    assert best_window_frame(norms, phases, window=5, before=30) == 10
+    assert best_window_frame(norms, phases, window=5, before=12) == 2  # the dip unseen
+    assert best_window_frame(norms, ["EXPLORE"] * 30, window=5, before=30) is None
+    norms[11] = None  # a frame without a state breaks the run: windows from frame 12 on
+    assert best_window_frame(norms, phases, window=5, before=30) == 14
+    with pytest.raises(ValueError, match="window"):
+        best_window_frame(norms, phases, window=0, before=30)
+
+
+def _plant_run(budget: float, seed: int = 12):
+    """:func:`_noisy_goal_run`'s plant for 40 s: (per frame |E|, phase, q; the controller)."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 0.5, (4, 7))
+    ctrl = UVSController(7, UVSConfig(budget=budget))
+    q = rng.uniform(-1.0, 1.0, 7)
+    q /= np.linalg.norm(A @ q)
+    norms, phases, qs = [], [], []
+    for k in range(400):
+        qs.append(q.copy())
+        qdot = ctrl.step(A @ q + _goal_noise(rng, k >= ctrl.cfg.noise_frames), q, k * 0.1)
+        norms.append(ctrl.error_norm)
+        phases.append(ctrl.phase)
+        q = q + qdot * 0.1
+    return norms, phases, qs, ctrl
+
+
+def test_the_replay_finds_the_joints_the_live_controller_goes_back_to():
+    norms, phases, qs, _ = _plant_run(0.0)
+    j = best_window_frame(norms, phases, window=9, before=300)
+    assert j is not None
+    *_, live = _plant_run(30.0)
+    assert live.detail.startswith("settled: budget")
+    np.testing.assert_allclose(live.best_median[1], qs[j])
+
+
+def test_the_cli_replays_records_and_refuses_one_made_with_a_budget(tmp_path):
+    norms = [0.5] * 40
+    norms[20:25] = [0.05] * 5
+    detail = {"trial": 0, "success": False, "distance_m": 0.06, "radius_m": 0.02,
+              "error_norms": norms, "phases": ["SERVO"] * 40,
+              "truth_series": {"distance_mm": [60.0] * 20 + [5.0] + [60.0] * 19,
+                               "angle_deg": [3.0] * 40}}
+    record = {"config": {"period": 0.1, "max_angle_deg": 10.0},
+              "results": [{"hammer": "B", "details": [detail]}]}
+    path = tmp_path / "t.json"
+    path.write_text(json.dumps(record))
+    r = replay_trial(detail, budget=3.5, period=0.1, window=5, max_angle=10.0)
+    assert r.frame == 20 and r.success and r.distance_mm == 5.0
+    assert not replay_trial(detail, budget=2.0, period=0.1, window=5, max_angle=10.0).success
+    out = tmp_path / "replayed.json"
+    run = subprocess.run(covgs_cmd("eval", "budget-replay", str(path), "--budget", "3.5",
+                                   "--best-window", "5", "--json", str(out)),
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    assert "successes 0 -> 1 of 1" in run.stdout
+    assert json.loads(out.read_text())["results"][0]["trials"][0]["frame"] == 20
+    record["config"]["budget"] = 29.0
+    path.write_text(json.dumps(record))
+    run = subprocess.run(covgs_cmd("eval", "budget-replay", str(path)), capture_output=True,
+                         text=True, timeout=60)
+    assert run.returncode == 2 and "recorded with a budget" in run.stderr
