@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from covgs_controller.metrics import TrialErrors
+
 #: phases in which the controller's servo step runs (and tracks the window)
 SERVO_PHASES = ("SERVO", "CONVERGED")
 
@@ -59,7 +61,7 @@ def best_window_frame(norms: list[float | None], phases: list[str | None], windo
         servo = phases[i] in SERVO_PHASES and n is not None and np.isfinite(n)
         run = run + 1 if servo else 0
         if run >= window:
-            med = float(np.median([float(v) for v in norms[i - window + 1:i + 1]]))  # type: ignore[arg-type]
+            med = float(np.median([v for v in norms[i - window + 1:i + 1] if v is not None]))
             if med < best:
                 best, best_i = med, i
     return None if best_i is None else best_i - window // 2
@@ -77,7 +79,10 @@ def replay_trial(d: dict[str, Any], budget: float, period: float, window: int,
     # no window: the controller settles where the budget finds it
     k = min(before, len(dist) - 1) if j is None else j
     dk, ak = dist[k], ang[k]
-    ok = dk is not None and ak is not None and dk < 1e3 * d["radius_m"] and ak < max_angle
+    # the trial runner's own success test
+    ok = dk is not None and ak is not None and TrialErrors(
+        distance_m=1e-3 * dk, radius_m=float(d["radius_m"]), angle_deg=ak,
+        strike_angle_deg=float("nan")).success(max_angle)
     return Replayed(trial=int(d["trial"]), recorded_success=bool(d["success"]),
                     recorded_distance_mm=1e3 * float(d["distance_m"]), success=bool(ok),
                     distance_mm=float("nan") if dk is None else float(dk),

@@ -144,10 +144,9 @@ METHODS = {
 def trial_budget(ns: argparse.Namespace) -> float:
     """The controller's ``--budget`` (s): ``--budget``, or by default ``--budget-margin`` less
     than ``--max-sim-time`` (the return to the best iterate takes a few frames); 0: none."""
-    budget = getattr(ns, "budget", None)
-    if budget is None:
-        return max(float(ns.max_sim_time) - float(getattr(ns, "budget_margin", 1.0)), 0.0)
-    return float(budget)
+    if ns.budget is None:
+        return max(float(ns.max_sim_time) - float(ns.budget_margin), 0.0)
+    return float(ns.budget)
 
 
 def controller_argv(ns: argparse.Namespace, hammer: str, instance: str, session: list[str]) -> list[str]:

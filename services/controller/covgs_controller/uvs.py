@@ -521,7 +521,7 @@ class UVSController:
         self._window: deque[tuple[float, np.ndarray]] = deque(maxlen=self.cfg.best_window)
         self._best_median = math.inf
         self._q_best_median: np.ndarray | None = None
-        self._finisher: Generator[np.ndarray, Obs, None] | None = None
+        self._finisher: Generator[np.ndarray, Obs, Obs] | None = None  # the return
 
     @property
     def condition(self) -> float:
@@ -590,13 +590,9 @@ class UVSController:
         self._explorer = None
         self.detail = (f"{why}: back to where the median |E| was least "
                        f"({self._best_median:.3g})")
-        self._finisher = self._finish(obs, self._q_best_median)
+        self._finisher = self._move_to(self._q_best_median, obs, reach=self.cfg.finish_reach,
+                                       frames=self.cfg.finish_frames)
         return self._finish_step(None)
-
-    def _finish(self, obs: Obs, target: np.ndarray) -> Generator[np.ndarray, Obs, None]:
-        """Drive to ``target`` (within ``finish_reach`` or for ``finish_frames`` frames)."""
-        yield from self._move_to(target, obs, reach=self.cfg.finish_reach,
-                                 frames=self.cfg.finish_frames)
 
     def _finish_step(self, obs: Obs | None) -> np.ndarray:
         """The return's next command (``obs`` None: its first, from the observation it began
