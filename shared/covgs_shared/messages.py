@@ -228,7 +228,9 @@ class Truth(Message):
     episode: int = 0  # the scene's reset count (see Image.episode)
 
 
-CONTROLLER_PHASES = ("IDLE", "EXPLORE", "SERVO", "CONVERGED", "HOLD", "FAULT")
+#: SETTLED: the controller stopped short of its tolerance at its best iterate (a spent budget,
+#: a quiet stall) and commands zero until the next episode; CONVERGED is within the tolerance
+CONTROLLER_PHASES = ("IDLE", "EXPLORE", "SERVO", "CONVERGED", "SETTLED", "HOLD", "FAULT")
 
 
 @register

@@ -71,18 +71,18 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         "back to where that was (0: off)")
     p.add_argument("--settle-share", type=float, default=d.settle_share,
                    help="a backtrack that finds |E| still high back where it was least stays "
-                        "there (CONVERGED) once the least was under this times the first |E| "
+                        "there (SETTLED) once the least was under this times the first |E| "
                         "(0: off)")
     p.add_argument("--quiet-share", type=float, default=d.quiet_share,
                    help="no re-probe for a stall or a growth while |E| is under this times the "
                         "episode's first |E| (0: off)")
     p.add_argument("--quiet-stop", action=argparse.BooleanOptionalAction, default=d.quiet_stop,
-                   help="with --quiet-share: a stall under that share settles (CONVERGED, held "
+                   help="with --quiet-share: a stall under that share settles (SETTLED, held "
                         "until the next episode) instead of servoing on")
     p.add_argument("--budget", type=float, default=d.budget,
                    help="episode budget (s of observation stamps): once spent, go back to the "
                         "joints where the median |E| over --best-window servo frames was least "
-                        "and settle there (CONVERGED; 0: off)")
+                        "and settle there (SETTLED; 0: off)")
     p.add_argument("--best-window", type=int, default=d.best_window,
                    help="consecutive servo frames whose median |E| --budget minimises")
     p.add_argument("--deadband-k", type=float, default=d.deadband_k,

@@ -10,7 +10,9 @@ middle frame ``j`` (see :mod:`covgs_controller.uvs`, item 5)::
     j  = i* - W // 2
 
 and settles. The replay judges the record's truth at frame ``j`` (``truth_series``: the
-face's distance from the nail top and the axis angle) with the trial's own success test. On
+face's distance from the nail top and the axis angle) with the trial's own success test. A
+trial that ended of itself before frame ``k_S`` (converged or settled: its controller stopped)
+never spends the budget, and keeps its recorded end. On
 session 21's 40 Table III trials it predicted each live run with the budget to 3.3 mm and
 every success and failure (controller README).
 
@@ -32,6 +34,9 @@ from covgs_controller.metrics import TrialErrors
 
 #: phases in which the controller's servo step runs (and tracks the window)
 SERVO_PHASES = ("SERVO", "CONVERGED")
+#: phases a trial ends in of itself, commands zero after (records from before session 26
+#: report a settle as CONVERGED)
+STOPPED_PHASES = ("CONVERGED", "SETTLED")
 
 
 @dataclass(frozen=True)
@@ -45,6 +50,7 @@ class Replayed:
     distance_mm: float
     angle_deg: float
     frame: int | None  # j, the frame returned to; None: no servo window before the budget
+    ended_before: bool = False  # the trial stopped of itself before the budget was spent
 
 
 def best_window_frame(norms: list[float | None], phases: list[str | None], window: int,
@@ -75,6 +81,11 @@ def replay_trial(d: dict[str, Any], budget: float, period: float, window: int,
     if not dist or not ang:
         raise ValueError(f"trial {d.get('trial')}: the record has no truth_series")
     before = int(round(budget / period))
+    if d.get("phase") in STOPPED_PHASES and int(d.get("steps", len(d["error_norms"]))) < before:
+        return Replayed(trial=int(d["trial"]), recorded_success=bool(d["success"]),
+                        recorded_distance_mm=1e3 * float(d["distance_m"]),
+                        success=bool(d["success"]), distance_mm=1e3 * float(d["distance_m"]),
+                        angle_deg=float(d["angle_deg"]), frame=None, ended_before=True)
     j = best_window_frame(d["error_norms"], d["phases"], window, before)
     # no window: the controller settles where the budget finds it
     k = min(before, len(dist) - 1) if j is None else j

@@ -14,8 +14,8 @@ no errors, so no error source runs). A trial:
    wait for its token ``covgs/alive/controller/<id>``;
 2. ``sim/reset`` with ``{"seed", "hammer"}``: a new random grasp; the reply is the first Truth;
 3. watch ``sim/truth``, ``controller/state``, the errors and the commands until the controller
-   reports CONVERGED or FAULT, or ``--max-sim-time`` (60 s) of simulated time has passed (a
-   wall-clock bound backs this up); stop the controller. Whenever no command follows the
+   reports CONVERGED, SETTLED or FAULT, or ``--max-sim-time`` (60 s) of simulated time has
+   passed (a wall-clock bound backs this up); stop the controller. Whenever no command follows the
    newest frame within ``--kick-after`` (1 s) of it (with an error source: of its error, which
    is waited for up to ``--error-wait``), publish one zero command, which is how a lockstep sim
    is asked for its next frame.
@@ -80,7 +80,7 @@ from covgs_shared.wire import WireError, decode_as
 
 from covgs_controller.metrics import TrialErrors, trial_errors
 
-FINAL_PHASES = ("CONVERGED", "FAULT")
+FINAL_PHASES = ("CONVERGED", "SETTLED", "FAULT")
 KICK_SOURCE = "trials"  # JointCommand.source of the runner's own zero commands
 
 
@@ -655,7 +655,8 @@ class TrialRunner:
 
 def summarise(method: str, hammer: str, cameras: str, results: list[TrialResult]) -> dict[str, Any]:
     ok = [r for r in results if r.success]
-    # within the tolerance: a controller that settled above it (a spent budget) did not converge
+    # within the tolerance, and before a budget was spent (which settles a converged controller
+    # where it is, at the budget's step count)
     conv = [float(r.steps) for r in results
             if r.phase == "CONVERGED" and not r.detail.startswith("settled")]
     return {

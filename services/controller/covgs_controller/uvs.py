@@ -39,7 +39,7 @@ controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motion
    ``backtrack`` times the least ``||E||`` servoing reached in the episode, the arm first goes
    back to the joints where that was and explores there: the steps that made it worse (a wrong
    selection that lasted, which led the arm astray) are undone, as in a line search. Optionally
-   (``settle_share``) it stays there instead, CONVERGED, when |E| is still over ``backtrack``
+   (``settle_share``) it stays there instead, SETTLED, when |E| is still over ``backtrack``
    times that least with the arm back where it was: the selection changed, not the arm.
 3. Control law, a velocity command over the free joints f::
 
@@ -59,18 +59,19 @@ controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motion
    per-joint speed limits and a maximum joint step per control period, then clipped so that
    no joint leaves its limits.
 4. CONVERGED when ``||E|| < tolerance`` for ``converge_frames`` frames in a row; back to SERVO
-   when it exceeds ``hysteresis * tolerance``.
+   when it exceeds ``hysteresis * tolerance``. SETTLED (the options below) is the controller
+   stopping short of the tolerance on purpose: commands zero until the next episode.
 
 Options, off by default (the README has what they did in the learned trials): a noise
 deadband (``deadband_k``: each component shrunk towards zero by k robust standard deviations
 of its recent innovations, :func:`shrink`, for the law, the progress tests and convergence),
 smaller probes for the re-probes (``reprobe_delta``), and no re-probe for a stall or a growth
 once |E| is under a share of where the episode began (``quiet_share``; with ``quiet_stop``
-such a stall settles, CONVERGED, instead).
+such a stall settles, SETTLED, instead).
 
 5. Optionally (``budget``, seconds of the episode's observation stamps) the episode ends by
    going back to the joints ``q*`` where the error, smoothed, was least, and staying there
-   (CONVERGED, commands zero until the next episode)::
+   (SETTLED, commands zero until the next episode; CONVERGED stays CONVERGED)::
 
        q* = q_{k - W/2},  k = argmin_k median(||E_{k-W+1}||, ..., ||E_k||)
 
@@ -99,6 +100,7 @@ PHASE_IDLE = "IDLE"
 PHASE_EXPLORE = "EXPLORE"
 PHASE_SERVO = "SERVO"
 PHASE_CONVERGED = "CONVERGED"
+PHASE_SETTLED = "SETTLED"
 PHASE_FAULT = "FAULT"
 
 
@@ -346,7 +348,7 @@ class UVSConfig:
     backtrack: float = 2.0
     # a backtrack that finds |E| still over backtrack times the least once back at the joints
     # where it was least has seen the error change with the arm where it was: the selection
-    # changed, not the task. With settle_share > 0 the arm then stays there (CONVERGED, held
+    # changed, not the task. With settle_share > 0 the arm then stays there (SETTLED, held
     # until the next episode) instead of exploring the new selection, provided the least was
     # under settle_share times the episode's first |E| (progress under the old selection).
     # 0: off (README: the learned trials)
@@ -356,14 +358,14 @@ class UVSConfig:
     # down to what a learned selection's jitter leaves (a right choice may sit anywhere on the
     # face and the nail's top), and a re-probe swings the face some 40 mm off the nail. 0: off
     quiet_share: float = 0.0
-    # with quiet_share on: a stall in the quiet zone settles instead (CONVERGED, commands zero
+    # with quiet_share on: a stall in the quiet zone settles instead (SETTLED, commands zero
     # until the next episode). A learned error that has come down to a share of where it began
     # and no longer falls is at what its jitter leaves; servoing it on moved the face off the
     # nail as often as onto it (README). A real tolerance for an error whose floor is unknown
     quiet_stop: bool = False
     # an episode budget in seconds of observation stamps (frames x period without them): once
     # spent, the arm goes back to the joints where the median |E| of best_window consecutive
-    # servo frames was least, and settles there (CONVERGED, commands zero until the next
+    # servo frames was least, and settles there (SETTLED, commands zero until the next
     # episode). A learned error never reaches the tolerance, so without a budget a trial ends
     # wherever its time limit finds the arm, often in a re-probe's swing; the best iterate is
     # what a line search would return. 0: off
@@ -462,7 +464,7 @@ class Settled(Exception):
 class UVSController:
     """Exploration, Broyden and the control law as one observation-driven state machine.
 
-    Phases: IDLE (nothing seen yet), EXPLORE, SERVO, CONVERGED, FAULT. Holding (stale errors,
+    Phases: IDLE (nothing seen yet), EXPLORE, SERVO, CONVERGED, SETTLED, FAULT. Holding (stale errors,
     lost perception, e-stop) is the service's business: it simply does not call :meth:`step`
     and commands zero; the last (q, E) pair stays a valid secant for when it resumes, since the
     arm does not move while held.
@@ -512,7 +514,8 @@ class UVSController:
         # |E| where the episode began, the median of its first still frames (settle_share,
         # quiet_share)
         self._first_norm = math.nan
-        # settled (budget, quiet_stop, settle_share): CONVERGED, commands zero until reset
+        # settled (budget, quiet_stop, settle_share; or converged when the budget was spent):
+        # commands zero until reset
         self._settled = False
         # the budget: the episode's clock, and the least median |E| over best_window
         # consecutive servo frames with the joints at the window's middle frame
@@ -559,7 +562,10 @@ class UVSController:
             return np.zeros(self.n)
         self._frames += 1
         clock = float(t) if t is not None else self._frames * self.cfg.period
-        if self._t0 is None:
+        # the earliest, not the first: a source whose clock starts at 0 sends a first stamp
+        # that reads as "none" (GeometricError.image_stamp 0), and the service's stand-in,
+        # the arrival time, is on another clock, far ahead of the frames after it
+        if self._t0 is None or clock < self._t0:
             self._t0 = clock
         if self._finisher is not None:
             return self._limit(self._finish_step((e, q)), q)
@@ -584,7 +590,7 @@ class UVSController:
     # -- the budget
     def _start_finish(self, obs: Obs, why: str) -> np.ndarray:
         if self.phase == PHASE_CONVERGED:  # within the tolerance: there is no better place
-            return self._settle(f"settled: {why}, converged")
+            return self._settle(f"settled: {why}, converged", PHASE_CONVERGED)
         if self._q_best_median is None:  # no servo window yet: nothing to go back to
             return self._settle(f"settled: {why}, before {self.cfg.best_window} servo frames")
         self._explorer = None
@@ -898,9 +904,10 @@ class UVSController:
             return False
         return self._quarter_median(newest=True) > (1.0 - cfg.stall_drop) * self._quarter_median(newest=False)
 
-    def _settle(self, why: str) -> np.ndarray:
-        """CONVERGED above the tolerance: commands zero until the next episode."""
-        self.phase = PHASE_CONVERGED
+    def _settle(self, why: str, phase: str = PHASE_SETTLED) -> np.ndarray:
+        """Stop here (SETTLED: short of the tolerance; CONVERGED: within it): commands zero
+        until the next episode."""
+        self.phase = phase
         self.detail = why
         self._settled = True
         self._explorer = None

@@ -83,3 +83,22 @@ def test_the_cli_replays_records_and_refuses_one_made_with_a_budget(tmp_path):
     run = subprocess.run(covgs_cmd("eval", "budget-replay", str(path)), capture_output=True,
                          text=True, timeout=60)
     assert run.returncode == 2 and "recorded with a budget" in run.stderr
+
+
+def test_a_trial_that_stopped_before_the_budget_keeps_its_recorded_end():
+    norms = [0.5] * 30
+    norms[10:15] = [0.05] * 5
+    detail = {"trial": 3, "success": False, "distance_m": 0.06, "radius_m": 0.02,
+              "angle_deg": 3.0, "steps": 30, "phase": "SETTLED",
+              "error_norms": norms, "phases": ["SERVO"] * 29 + ["SETTLED"],
+              "truth_series": {"distance_mm": [60.0] * 10 + [5.0] * 5 + [60.0] * 15,
+                               "angle_deg": [3.0] * 30}}
+    r = replay_trial(detail, budget=3.5, period=0.1, window=5, max_angle=10.0)
+    assert r.ended_before and r.frame is None and not r.success and r.distance_mm == 60.0
+    # one still servoing when its record ends is cut at the budget: it goes back to the dip
+    detail["phase"] = "SERVO"
+    r = replay_trial(detail, budget=3.5, period=0.1, window=5, max_angle=10.0)
+    assert not r.ended_before and r.frame == 10 and r.success
+    # a budget spent before the stop: the budget ends it, whatever came after
+    detail["phase"] = "CONVERGED"
+    assert not replay_trial(detail, budget=2.5, period=0.1, window=5, max_angle=10.0).ended_before

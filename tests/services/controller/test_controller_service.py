@@ -53,6 +53,42 @@ def test_a_new_episode_starts_over(router, procs, watch, tmp_path):
     assert c["episodes"] == 1
 
 
+def test_a_spent_budget_is_published_as_settled_and_a_new_episode_starts_over(router, procs,
+                                                                               watch, tmp_path):
+    """``--budget``: the controller stops short of the tolerance on purpose, and says so on the
+    wire (SETTLED, not CONVERGED), commanding zero until the next episode."""
+    start_plant(procs, router, tmp_path, "--clock", "lockstep", "--source", "oracle")
+    start_controller(procs, router, tmp_path, watch, "--errors", "oracle", "--budget", "6")
+
+    def kicked() -> bool:  # a lockstep frame is sent once: again until the controller has it
+        watch.ctl("kick")
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            if watch.phase() not in (None, "IDLE"):
+                return True
+            time.sleep(0.05)
+        return False
+
+    wait_until(kicked, timeout=20, what="the controller's first frame")
+    wait_until(lambda: watch.phase() == "SETTLED", timeout=40,
+               what=f"SETTLED ({procs.log('controller')[-800:]})")
+    s = watch.last_state()
+    # 6 s of the plant's stamps (0.05 s a frame, from 0): explored by frame 65, then servoing,
+    # then back to where the servo frames' median |E| was least
+    assert s is not None and s.detail.startswith("settled: budget"), s
+    assert "back to where the median |E| was least" in s.detail, s
+    assert "CONVERGED" not in {x.phase for x in watch.states}
+    assert watch.plant_stats()["error_norm"] > 0.004  # short of the tolerance
+    cmd = watch.last_command()
+    assert cmd is not None and not np.any(cmd.velocities)
+    seen = len(watch.states)
+    watch.ctl("new_episode")
+    wait_until(lambda: watch.plant_stats()["error_norm"] > 0.1, timeout=5, what="the new target")
+    watch.ctl("kick")
+    wait_until(lambda: any(x.phase == "EXPLORE" for x in watch.states[seen:]), timeout=10,
+               what="a new exploration")
+
+
 def test_lockstep_waits_for_a_slow_error_source_without_holding(router, procs, watch, tmp_path):
     """Errors 0.5 s after their frame, over the 0.3 s deadline: a lockstep plant does not move
     meanwhile, so the controller keeps stepping (no HOLD, one command per frame)."""

@@ -272,12 +272,16 @@ def test_a_trial_waits_for_the_last_error_in_flight_before_its_controller_starts
 def test_a_trial_that_settled_above_the_tolerance_does_not_count_as_converged():
     from covgs_controller.trials import TrialResult, summarise
 
-    def trial(t: int, detail: str, steps: int) -> TrialResult:
-        return TrialResult(trial=t, seed=t, success=False, phase="CONVERGED", steps=steps,
+    def trial(t: int, detail: str, steps: int, phase: str = "CONVERGED") -> TrialResult:
+        return TrialResult(trial=t, seed=t, success=False, phase=phase, steps=steps,
                            sim_time=0.1 * steps, wall_time=1.0, distance_m=0.03, radius_m=0.02,
                            angle_deg=5.0, strike_angle_deg=5.0, first_success_step=None,
                            detail=detail)
 
     row = summarise("m", "B", "stereo", [trial(0, "|E| < 0.004 for 5 frames", 100),
-                                         trial(1, "settled: budget of 29 s spent (29 s)", 293)])
+                                         trial(1, "settled: budget of 29 s spent (29 s)", 293,
+                                               "SETTLED"),
+                                         # a converged controller that the budget then fixed
+                                         trial(2, "settled: budget of 29 s spent, converged",
+                                               293)])
     assert row["steps_to_converge"]["max"] == 100 and row["steps_to_converge"]["median"] == 100

@@ -485,12 +485,12 @@ def test_a_backtrack_that_finds_the_error_changed_where_it_was_least_settles_the
     reach = UVSConfig().probe_reach * UVSConfig().probe_delta
     ctrl, q_least, q_end = _switched_run(UVSConfig(settle_share=0.5))
     assert q_least is not None
-    assert ctrl.phase == "CONVERGED" and "selection changed" in ctrl.detail
+    assert ctrl.phase == "SETTLED" and "selection changed" in ctrl.detail
     assert ctrl.stats["backtracks"] == 1 and ctrl.stats["explorations"] == 2
     # it went back to where the error was least, stays there and commands nothing more
     assert np.max(np.abs(q_end - ctrl.least[1])) <= reach
     assert float(np.linalg.norm(np.diag([1.0, 0.5]) @ (q_end - [0.3, -0.2]))) < 0.1
-    assert not np.any(ctrl.step(np.ones(2), q_end, 100.0)) and ctrl.phase == "CONVERGED"
+    assert not np.any(ctrl.step(np.ones(2), q_end, 100.0)) and ctrl.phase == "SETTLED"
     ctrl.reset()  # a new episode explores again
     ctrl.step(np.ones(2), q_end, 0.0)
     assert ctrl.phase == "EXPLORE"
@@ -693,9 +693,10 @@ def test_a_stall_in_the_quiet_zone_settles_with_quiet_stop(seed):
     for k in range(400):
         noise = _goal_noise(rng, k >= ctrl.cfg.noise_frames)  # the plant of _noisy_goal_run
         q = q + ctrl.step(A @ q + noise, q, k * 0.1) * 0.1
-        if ctrl.phase == "CONVERGED":
+        if ctrl.phase in ("CONVERGED", "SETTLED"):
             break
-    assert ctrl.phase == "CONVERGED" and ctrl.detail.startswith("settled"), ctrl.detail
+    # short of the tolerance: SETTLED, not CONVERGED
+    assert ctrl.phase == "SETTLED" and ctrl.detail.startswith("settled"), ctrl.detail
     assert ctrl.stats["explorations"] == 1  # no re-probe on the way down
     assert float(np.linalg.norm((A @ q)[:3])) < 0.1  # a tenth of where it began
     held = q.copy()
@@ -710,7 +711,7 @@ def test_an_error_still_falling_in_the_quiet_zone_is_not_settled():
     q = np.random.default_rng(6).uniform(-1.0, 1.0, 7)
     for k in range(300):
         q = q + ctrl.step(A @ q, q, k * 0.1) * 0.1
-        if ctrl.phase == "CONVERGED":
+        if ctrl.phase in ("CONVERGED", "SETTLED"):
             break
     # a clean plant converges by the tolerance, not by settling above it
     assert ctrl.phase == "CONVERGED" and ctrl.detail.startswith("|E| <"), ctrl.detail
@@ -737,7 +738,7 @@ def test_a_spent_budget_goes_back_to_where_the_smoothed_error_was_least_and_stay
     plain, plain_truths, _ = _budget_run(0.0, seed)
     ctrl, truths, q = _budget_run(30.0, seed)
     assert plain.phase != "CONVERGED"  # the plain controller is still probing at 40 s
-    assert ctrl.phase == "CONVERGED" and ctrl.detail.startswith("settled: budget"), ctrl.detail
+    assert ctrl.phase == "SETTLED" and ctrl.detail.startswith("settled: budget"), ctrl.detail
     _, q_best = ctrl.best_median
     assert q_best is not None
     assert float(np.max(np.abs(q - q_best))) <= ctrl.cfg.finish_reach
@@ -757,6 +758,7 @@ def test_a_budget_spent_within_the_tolerance_settles_where_it_is():
             converged_at = q.copy()
     assert converged_at is not None
     assert ctrl.detail.startswith("settled: budget") and ctrl.detail.endswith("converged")
+    assert ctrl.phase == "CONVERGED"  # within the tolerance it is not merely settled
     assert float(np.linalg.norm(A @ q)) < UVSConfig().tolerance
 
 
@@ -768,8 +770,23 @@ def test_with_a_budget_running_out_of_explorations_ends_at_the_best_iterate_not_
     q /= np.linalg.norm(A @ q)
     for k in range(400):
         q = q + ctrl.step(A @ q + _goal_noise(rng, k >= ctrl.cfg.noise_frames), q, k * 0.1) * 0.1
-        if ctrl.phase in ("CONVERGED", "FAULT"):
+        if ctrl.phase in ("CONVERGED", "SETTLED", "FAULT"):
             break
-    assert ctrl.phase == "CONVERGED" and "gave up after 1 explorations" in ctrl.detail, ctrl.detail
+    assert ctrl.phase == "SETTLED" and "gave up after 1 explorations" in ctrl.detail, ctrl.detail
     q_best = ctrl.best_median[1]
     assert q_best is not None and float(np.max(np.abs(q - q_best))) <= ctrl.cfg.finish_reach
+
+
+def test_the_budget_counts_from_the_earliest_stamp_when_the_first_reads_as_none():
+    """A plant whose clock starts at 0: the service stands the arrival time in for the first
+    frame's stamp (0 reads as none), on another clock, far ahead of the frames after it."""
+    A = np.random.default_rng(5).normal(0.0, 0.5, (4, 7))
+    ctrl = UVSController(7, UVSConfig(budget=2.0))
+    q = np.random.default_rng(6).uniform(-1.0, 1.0, 7)
+    for k in range(100):
+        t = 1.7e9 if k == 0 else 0.05 * k
+        q = q + ctrl.step(A @ q, q, t) * 0.05
+        if ctrl.phase == "SETTLED":
+            break
+    assert ctrl.phase == "SETTLED" and ctrl.detail.startswith("settled: budget of 2 s"), ctrl.detail
+    assert k == 41  # 2 s after the second frame (0.05 s)
