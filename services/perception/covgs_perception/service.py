@@ -29,6 +29,8 @@ from covgs_shared.bus import LatestSlot, Node
 from covgs_shared.messages import ConstraintBlock, GeometricError, Image, JobStatus
 from covgs_shared.task import TaskSpec
 
+from covgs_perception.learn.stereo import CameraModel
+
 log = logging.getLogger("covgs.perception")
 
 
@@ -40,7 +42,8 @@ class Selector(Protocol):
 
     def select(self, images: dict[str, np.ndarray], top_p: int = 1,
                stamp: float | None = None,
-               self_masks: dict[str, np.ndarray] | None = None) -> list[ConstraintBlock]: ...
+               self_masks: dict[str, np.ndarray] | None = None,
+               cameras: dict[str, CameraModel] | None = None) -> list[ConstraintBlock]: ...
 
     # optional: ``reset_motion()``, forget the image history (called when the episode changes)
 
@@ -315,7 +318,14 @@ class PerceptionService:
         # the stamp gives a motion-aware model the time since the previous frame set
         masks = {cam: m for cam, img in fs.images.items()
                  if (m := img.self_mask_array()) is not None}
-        blocks = model.select(rgb, top_p=self._top_p, stamp=fs.stamp, self_masks=masks or None)
+        # what the two views' joint choice needs (the model's stereo settings; off by default)
+        cameras = {cam: CameraModel(np.asarray(img.K, np.float64),
+                                    np.asarray(img.T_world_cam, np.float64),
+                                    None if img.dist is None else np.asarray(img.dist))
+                   for cam, img in fs.images.items()
+                   if img.K is not None and img.T_world_cam is not None}
+        blocks = model.select(rgb, top_p=self._top_p, stamp=fs.stamp, self_masks=masks or None,
+                              cameras=cameras or None)
         msg = GeometricError(
             task=self.task_name, error=GeometricError.stack(blocks), blocks=blocks,
             image_seq=fs.frame_id, image_stamp=fs.stamp, source="learned", model=model_id(model),

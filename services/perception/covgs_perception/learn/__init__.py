@@ -8,6 +8,7 @@ Modules:
     nn          the learnable parts: node encoder, message passing encoder E_k, selector U_k,
                 part scorers for pruning, the task function T_k.
     model       TaskModel: load a model file and select constraints on camera images.
+    stereo      the two views' picks chosen together by their epipolar geometry.
     data        datasets, cached preparation (ORB, patches, optical-flow tracks) and sampling.
     objectives  the VGS-IL frame-order objective and the CoVGS-IL similarity objective.
     train       TrainConfig and train(): Algorithm 1 of the paper with checkpoints.

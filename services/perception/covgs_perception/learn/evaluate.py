@@ -27,6 +27,7 @@ from covgs_shared.task import ConstraintSpec
 from covgs_perception.learn import data, graphs
 from covgs_perception.learn.features import Features
 from covgs_perception.learn.model import Selection, TaskModel, ensemble, load_model, parse_settings
+from covgs_perception.learn.stereo import CameraModel
 
 METHODS = ("covgs", "random", "hand_tracking")
 
@@ -125,6 +126,8 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
     for src in videos:
         od = data.open_dataset(src)
         Ks = {c.name: np.asarray(c.K, np.float64) for c in od.ds.cameras}
+        calib = {c.name: CameraModel(Ks[c.name], np.asarray(c.T_world_cam, np.float64))
+                 for c in od.ds.cameras if c.T_world_cam is not None}
         for ep in od.ds.episodes:
             hammer = str(ep.hammer)
             cams = sorted(Ks)
@@ -137,13 +140,16 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
             for fi, fr in enumerate(od.ds.frames(int(ep.index))):
                 if max_frames is not None and fi >= max_frames:
                     break
+                # the robot's own pixels, where the videos keep them (perception's input live
+                # too: Image.self_mask)
+                views = {cam: model.features(np.asarray(fr.images[cam]), cam,
+                                             fi / float(od.ds.fps),
+                                             getattr(fr, "self_masks", {}).get(cam))
+                         for cam in cams}
+                chosen = model.select_views(views, calib)  # each view alone unless `stereo`
                 for cam in cams:
-                    img = np.asarray(fr.images[cam])
-                    # the robot's own pixels, where the videos keep them (perception's
-                    # input live too: Image.self_mask)
-                    feats = model.features(img, cam, fi / float(od.ds.fps),
-                                           getattr(fr, "self_masks", {}).get(cam))
-                    sels: list[Selection] = model.select_features(feats, cam)
+                    img, feats = np.asarray(fr.images[cam]), views[cam]
+                    sels: list[Selection] = chosen[cam]
                     for i, (c, s) in enumerate(zip(model.task.constraints, sels, strict=True)):
                         picks = {
                             "covgs": s.pixels[0] if len(s.inst) else np.full((s.inst.shape[1], 2),

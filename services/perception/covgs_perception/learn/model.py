@@ -39,7 +39,7 @@ import pickle
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
@@ -50,7 +50,7 @@ from covgs_shared import geometry
 from covgs_shared.messages import ConstraintBlock
 from covgs_shared.task import ConstraintSpec, TaskSpec
 
-from covgs_perception.learn import graphs
+from covgs_perception.learn import graphs, stereo
 from covgs_perception.learn.features import (
     MOTION_DT,
     FeatureExtractor,
@@ -61,6 +61,7 @@ from covgs_perception.learn.features import (
     positions_before,
 )
 from covgs_perception.learn.nn import EnsembleFunction, PruneSizes, TaskFunction
+from covgs_perception.learn.stereo import CameraModel
 from covgs_perception.learn.temporal import VoteFilter, feature_flow
 
 FORMAT = "covgs-task-model/1"
@@ -150,13 +151,23 @@ class ModelConfig:
     # Needs a point-to-point constraint before the line's in the task. 0: off
     couple: float = 0.0
     couple_radius: float = 32.0  # px, 640 x 480 view; capped at three times it (about a head)
+    # run time, > 0 with two calibrated views (select_views; the service, from the images' K
+    # and T_world_cam): each constraint's picks in the two images are chosen together, the
+    # pair of the best scores whose points lie on each other's epipolar lines, with this
+    # sigma (px, 640 x 480 view) of a point's epipolar distance (learn.stereo). The right
+    # point-to-point instance is among a view's top 16 in 77-100% of the evaluation frames
+    # and its top-1 in 37-84%; a right pair's points are 3-5 px from each other's lines, a
+    # wrong pair's 18-45 px. 0: each view on its own
+    stereo: float = 0.0
+    stereo_line: float = 0.0  # the same for a line's endpoints (silhouette corners: looser)
+    stereo_top: int = 16  # the candidates of each view the pair is chosen among
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
             "vote_smooth", "target_vote", "target_hold", "target_hold_arm", "self_mask",
-            "couple", "couple_radius")
+            "couple", "couple_radius", "stereo", "stereo_line", "stereo_top")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -236,6 +247,33 @@ class Selection:
                                    scores=np.zeros(0))
         return ConstraintBlock(name=c.name, kind=c.kind, camera=self.camera, error=self.error[0],
                                pixels=self.pixels[0], scores=self.probs)
+
+
+@dataclass
+class _View:
+    """One camera's image as the scorers take it, and the choices made on it so far."""
+
+    feats: Features
+    camera: str
+    images: Any  # the patches as the node encoders take them (prepare_patches)
+    bits: torch.Tensor
+    coords: torch.Tensor
+    motion: torch.Tensor
+    image: torch.Tensor | None  # the line scorer's image (line_pixels)
+    out: list[Selection] = field(default_factory=list)
+    picks: list[_Pick | None] = field(default_factory=list)
+    tool_point: np.ndarray | None = None  # (2,) this view's point-to-point tool pick
+
+
+@dataclass
+class _Ranked:
+    """One constraint's candidates in one view. inst (n, k); probs (n,); z (n, d)."""
+
+    inst: np.ndarray
+    probs: torch.Tensor
+    z: torch.Tensor
+    followed: tuple[np.ndarray, _Pick] | None
+    n_candidates: int
 
 
 def build_functions(task: TaskSpec, cfg: ModelConfig, members: int = 1) -> torch.nn.ModuleList:
@@ -320,6 +358,7 @@ class TaskModel:
         self._votes: dict[tuple[str, int] | tuple[str, int, int], VoteFilter] = {}
         # the target filters whose tool has been far from them this episode (target_hold_arm)
         self._hold_armed: set[tuple[str, int] | tuple[str, int, int]] = set()
+        self._F: tuple[Any, np.ndarray] | None = None  # (the cameras, F_right_left)
 
     def set_run_time(self, **values: Any) -> None:
         """Change fields of :data:`RUN_TIME` (the pruning sizes, ``stick``...) of a loaded model
@@ -457,6 +496,39 @@ class TaskModel:
                         exhaustive: bool = False, sizes: PruneSizes | None = None
                         ) -> list[Selection]:
         """Selection on already extracted features: one :class:`Selection` per constraint."""
+        v = self._view(feats, camera)
+        for ci in range(len(self.task.constraints)):
+            self._choose(v, ci, self._rank(v, ci, exhaustive, sizes), top_p)
+        self._keep(v)
+        return v.out
+
+    def select_views(self, feats: dict[str, Features], cameras: dict[str, CameraModel],
+                     top_p: int = 1) -> dict[str, list[Selection]]:
+        """Selection on two calibrated views at once: with ``stereo`` (points) or
+        ``stereo_line`` (lines) on, each constraint's picks in the two images are the pair
+        most likely by both views' scores and their epipolar distance
+        (:mod:`covgs_perception.learn.stereo`); with both off, or fewer or more than two
+        views, or a view without its camera model, each view on its own
+        (:meth:`select_features`). -> camera -> one Selection per constraint."""
+        cams = sorted(feats)
+        F = self._stereo_geometry(cams, cameras)
+        if F is None:
+            return {cam: self.select_features(feats[cam], cam, top_p) for cam in cams}
+        views = [self._view(feats[cam], cam) for cam in cams]
+        for ci in range(len(self.task.constraints)):
+            if self._pool is None:
+                ranked = [self._rank(v, ci) for v in views]
+            else:  # the scorers in parallel as the features were (select_with_z)
+                ranked = list(self._pool.map(lambda v, ci=ci: self._rank(v, ci), views))
+            firsts = self._stereo_pick(views, ranked, ci, F, [cameras[c] for c in cams])
+            for v, r, first in zip(views, ranked, firsts, strict=True):
+                self._choose(v, ci, r, top_p, first)
+        for v in views:
+            self._keep(v)
+        return {v.camera: v.out for v in views}
+
+    # -- the stages of a selection: a view's inputs, a constraint's ranking, its choice
+    def _view(self, feats: Features, camera: str) -> _View:
         patches, bits, coords, motion = feature_tensors(feats)
         image = None
         if self.cfg.line_pixels:
@@ -464,75 +536,138 @@ class TaskModel:
                 raise ValueError("this model's line scorer reads the image: use features() "
                                  "(or set Features.line_image)")
             image = line_image_tensor(feats.line_image)
-        out: list[Selection] = []
-        picks: list[_Pick | None] = []
-        tool_point: np.ndarray | None = None  # (2,) this frame's point-to-point tool pick
         # one architecture for every constraint (build_functions): one conversion of the patches
         images = self._fns[0].prepare_patches(patches) if len(self._fns) else patches
-        for ci, (c, fn) in enumerate(zip(self.task.constraints, self._fns, strict=True)):
-            h0, ns = fn.node_inputs(images, bits, coords, motion)
-            followed = self._followed(feats, camera, ci, c.kind)
-            follow = None if followed is None else followed[0]
-            if exhaustive:
-                cand = fn.exhaustive(h0, coords, ns, feats.xy, self.cfg.min_line_length, image)
-                if follow is not None:
-                    cand = fn.with_instances(h0, coords, ns, cand, follow[None], image)
-            else:
-                cand = fn.candidates(h0, coords, ns, feats.xy, sizes or self.sizes, keep=follow,
-                                     image=image)
-            b, z = fn.score(h0, coords, cand)
-            if len(b) == 0:
-                self._voted(feats, camera, ci, None, fn.struct.groups)
-                k, d = fn.struct.n_nodes, self.cfg.z_dim
-                out.append(Selection(c, camera, np.zeros((0, k), np.int64),
-                                     np.zeros((0, k, 2)), np.zeros(0), np.zeros((0, d)),
-                                     np.zeros((0, c.dim)), 0))
-                picks.append(None)
-                continue
-            groups = fn.struct.groups
-            if followed is not None:
-                follow, pick = followed
-                shared = graphs.shared_roles(cand.inst, follow, groups).astype(np.float32)
-                # the tool's part (role 0) holds only once it has been seen to move
-                if pick.moved[list(groups[0])].max() \
-                        < self.cfg.stick_moved * _px_scale(feats):
-                    shared[:, 0] = 0.0
-                b = b + self.cfg.stick * torch.from_numpy(shared.sum(axis=1))
-            if self.cfg.couple > 0 and c.kind == "line_to_line" and tool_point is not None:
-                tool_xy = feats.xy[cand.inst[:, list(groups[0])]]
-                gap = geometry.point_to_segment_distance(tool_point, tool_xy[:, 0], tool_xy[:, 1])
-                radius = self.cfg.couple_radius * _px_scale(feats)
-                penalty = np.minimum((gap / radius) ** 2, 9.0)
-                b = b - self.cfg.couple * torch.from_numpy(penalty.astype(np.float32))
-            p = torch.softmax(b, dim=0)
-            top = torch.topk(p, min(top_p, len(p))).indices.numpy()
-            inst = cand.inst[top]
-            px = graphs.orient_lines(feats.xy[inst], c.kind)
-            voted = self._voted(feats, camera, ci, px[0], groups)
-            if voted is not None:
-                px = px.copy()
-                px[0] = voted
-            if c.kind == "point_to_point" and tool_point is None:
-                tool_point = px[0, groups[0][0]]
-            out.append(Selection(c, camera, inst, px, p[top].numpy().astype(np.float64),
-                                 z[top].numpy(), c.error(px), len(b)))
-            picks.append(_next_pick(feats.xy[inst[0]], inst[0], followed, groups))
+        return _View(feats, camera, images, bits, coords, motion, image)
+
+    @torch.inference_mode()  # its own: it may run in a pool's thread
+    def _rank(self, v: _View, ci: int, exhaustive: bool = False,
+              sizes: PruneSizes | None = None) -> _Ranked | None:
+        """Constraint ``ci``'s candidates in view ``v`` and their selection probabilities;
+        None when the image has no instance."""
+        c, fn, feats = self.task.constraints[ci], self._fns[ci], v.feats
+        h0, ns = fn.node_inputs(v.images, v.bits, v.coords, v.motion)
+        followed = self._followed(feats, v.camera, ci, c.kind)
+        follow = None if followed is None else followed[0]
+        if exhaustive:
+            cand = fn.exhaustive(h0, v.coords, ns, feats.xy, self.cfg.min_line_length, v.image)
+            if follow is not None:
+                cand = fn.with_instances(h0, v.coords, ns, cand, follow[None], v.image)
+        else:
+            cand = fn.candidates(h0, v.coords, ns, feats.xy, sizes or self.sizes, keep=follow,
+                                 image=v.image)
+        b, z = fn.score(h0, v.coords, cand)
+        if len(b) == 0:
+            return None
+        groups = fn.struct.groups
+        if followed is not None:
+            follow, pick = followed
+            shared = graphs.shared_roles(cand.inst, follow, groups).astype(np.float32)
+            # the tool's part (role 0) holds only once it has been seen to move
+            if pick.moved[list(groups[0])].max() < self.cfg.stick_moved * _px_scale(feats):
+                shared[:, 0] = 0.0
+            b = b + self.cfg.stick * torch.from_numpy(shared.sum(axis=1))
+        if self.cfg.couple > 0 and c.kind == "line_to_line" and v.tool_point is not None:
+            tool_xy = feats.xy[cand.inst[:, list(groups[0])]]
+            gap = geometry.point_to_segment_distance(v.tool_point, tool_xy[:, 0], tool_xy[:, 1])
+            radius = self.cfg.couple_radius * _px_scale(feats)
+            penalty = np.minimum((gap / radius) ** 2, 9.0)
+            b = b - self.cfg.couple * torch.from_numpy(penalty.astype(np.float32))
+        return _Ranked(cand.inst, torch.softmax(b, dim=0), z, followed, len(b))
+
+    def _choose(self, v: _View, ci: int, r: _Ranked | None, top_p: int,
+                first: int | None = None) -> None:
+        """Constraint ``ci``'s choice in view ``v``: its top ``top_p`` candidates (with
+        ``first``, that candidate first), voted over time; appended to the view."""
+        c, fn, feats = self.task.constraints[ci], self._fns[ci], v.feats
+        groups = fn.struct.groups
+        if r is None:
+            self._voted(feats, v.camera, ci, None, groups)
+            k, d = fn.struct.n_nodes, self.cfg.z_dim
+            v.out.append(Selection(c, v.camera, np.zeros((0, k), np.int64), np.zeros((0, k, 2)),
+                                   np.zeros(0), np.zeros((0, d)), np.zeros((0, c.dim)), 0))
+            v.picks.append(None)
+            return
+        top = torch.topk(r.probs, min(top_p, len(r.probs))).indices.numpy()
+        if first is not None and first != top[0]:
+            top = np.concatenate([[first], top[top != first]])[:len(top)]
+        inst = r.inst[top]
+        px = graphs.orient_lines(feats.xy[inst], c.kind)
+        voted = self._voted(feats, v.camera, ci, px[0], groups)
+        if voted is not None:
+            px = px.copy()
+            px[0] = voted
+        if c.kind == "point_to_point" and v.tool_point is None:
+            v.tool_point = px[0, groups[0][0]]
+        v.out.append(Selection(c, v.camera, inst, px, r.probs[top].numpy().astype(np.float64),
+                               r.z[top].numpy(), c.error(px), r.n_candidates))
+        v.picks.append(_next_pick(feats.xy[inst[0]], inst[0], r.followed, groups))
+
+    def _keep(self, v: _View) -> None:
         if self.keeps_history:
-            self._picks[camera] = picks
-        return out
+            self._picks[v.camera] = v.picks
+
+    # -- stereo
+    def _stereo_geometry(self, cams: list[str], cameras: dict[str, CameraModel]
+                         ) -> np.ndarray | None:
+        """F_right_left of the two views (sorted names: the first is "left"), or None when
+        the stereo choice is off or cannot be made."""
+        if (self.cfg.stereo <= 0 and self.cfg.stereo_line <= 0) or len(cams) != 2 \
+                or any(c not in cameras for c in cams):
+            return None
+        key = tuple((c, cameras[c].K.tobytes(), cameras[c].T_world_cam.tobytes()) for c in cams)
+        if self._F is None or self._F[0] != key:
+            self._F = (key, stereo.fundamental(cameras[cams[0]], cameras[cams[1]]))
+        return self._F[1]
+
+    def _stereo_pick(self, views: list[_View], ranked: list[_Ranked | None], ci: int,
+                     F: np.ndarray, cams: list[CameraModel]) -> list[int | None]:
+        """The candidates of the two views chosen together (indices into their rankings);
+        None each when a view has none or no primitive of the constraint takes part."""
+        if any(r is None for r in ranked):
+            return [None, None]
+        c, groups = self.task.constraints[ci], self._fns[ci].struct.groups
+        scale = _px_scale(views[0].feats)
+        sigmas = [scale * (self.cfg.stereo if len(g) == 1 else self.cfg.stereo_line)
+                  for g in groups]
+        if not any(s > 0 for s in sigmas):
+            return [None, None]
+        tops, pxs, probs = [], [], []
+        for v, r, cam in zip(views, ranked, cams, strict=True):
+            assert r is not None
+            top = torch.topk(r.probs, min(self.cfg.stereo_top, len(r.probs))).indices.numpy()
+            tops.append(top)
+            pxs.append(stereo.undistort(cam, graphs.orient_lines(v.feats.xy[r.inst[top]],
+                                                                 c.kind)))
+            probs.append(r.probs[top].numpy())
+        D = stereo.pair_distance(F, pxs[0], pxs[1], groups, sigmas)
+        i, j = stereo.joint_pick(probs[0], probs[1], D)
+        return [int(tops[0][i]), int(tops[1][j])]
 
     def select_with_z(self, images: dict[str, np.ndarray], top_p: int = 1,
                       stamp: float | None = None,
-                      self_masks: dict[str, np.ndarray] | None = None) -> list[Selection]:
+                      self_masks: dict[str, np.ndarray] | None = None,
+                      cameras: dict[str, CameraModel] | None = None) -> list[Selection]:
         """Selections (with the top instances' embeddings z) per camera, camera-major.
-        ``self_masks``: camera -> (H, W) bool, the robot's own pixels (:meth:`features`)."""
+        ``self_masks``: camera -> (H, W) bool, the robot's own pixels (:meth:`features`).
+        ``cameras``: camera -> its calibration, for the two views' joint choice
+        (``stereo``; :meth:`select_views`)."""
         masks = self_masks or {}
+        cams = sorted(images)
+        if cameras and self._stereo_geometry(cams, cameras) is not None:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=len(cams),
+                                                thread_name_prefix="covgs-camera")
+            feats = dict(zip(cams, self._pool.map(
+                lambda cam: self.features(np.asarray(images[cam]), cam, stamp, masks.get(cam)),
+                cams), strict=True))
+            chosen = self.select_views(feats, cameras, top_p)
+            return [s for cam in cams for s in chosen[cam]]
 
         def one(cam: str) -> list[Selection]:
             return self.select_features(
                 self.features(np.asarray(images[cam]), cam, stamp, masks.get(cam)), cam, top_p)
 
-        cams = sorted(images)
         if len(cams) < 2:
             return [s for cam in cams for s in one(cam)]
         # the cameras in parallel: OpenCV and torch release the GIL, and each camera has its
@@ -544,9 +679,10 @@ class TaskModel:
 
     def select(self, images: dict[str, np.ndarray], top_p: int = 1,
                stamp: float | None = None,
-               self_masks: dict[str, np.ndarray] | None = None) -> list[ConstraintBlock]:
+               self_masks: dict[str, np.ndarray] | None = None,
+               cameras: dict[str, CameraModel] | None = None) -> list[ConstraintBlock]:
         """One :class:`ConstraintBlock` per camera per constraint (see the module doc)."""
-        return [s.block() for s in self.select_with_z(images, top_p, stamp, self_masks)]
+        return [s.block() for s in self.select_with_z(images, top_p, stamp, self_masks, cameras)]
 
     @property
     def n_members(self) -> int:

@@ -346,3 +346,35 @@ def test_the_coupling_scores_down_tool_lines_that_miss_the_tool_point() -> None:
     assert sorted(free) == pytest.approx(sorted(coupled))  # the same candidates, re-ranked
     with pytest.raises(ValueError, match="couple_radius must be > 0"):
         _model(False).set_run_time(couple_radius=0)
+
+
+def test_two_calibrated_views_are_chosen_together_with_stereo_on() -> None:
+    from covgs_perception.learn.stereo import CameraModel, epipolar_distance, fundamental
+
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+    K = np.array([[300.0, 0.0, img.shape[1] / 2], [0.0, 300.0, img.shape[0] / 2], [0, 0, 1]])
+    T_right = np.eye(4)
+    T_right[0, 3] = 0.2  # a rectified pair: a point's twin lies on its own row
+    cams = {"left": CameraModel(K, np.eye(4)), "right": CameraModel(K, T_right)}
+    F = fundamental(cams["left"], cams["right"])
+    # the right view is the left one 6 rows down: each feature's twin is 6 px off its line
+    views = {"left": img, "right": np.ascontiguousarray(np.roll(img, 6, axis=0))}
+
+    def pp_pair(**settings: float) -> tuple[np.ndarray, np.ndarray]:
+        m = _model(False, stick=0.0)
+        m.set_run_time(**settings)
+        feats = {cam: m.features(im, cam, 1.0) for cam, im in views.items()}
+        chosen = m.select_views(feats, cams)
+        assert [s.constraint.kind for s in chosen["left"]] == ["point_to_point", "line_to_line"]
+        return chosen["left"][0].pixels[0], chosen["right"][0].pixels[0]
+
+    alone_l, alone_r = pp_pair()
+    # each view alone: the (random) scorer's favourites, off each other's lines
+    assert float(np.max(epipolar_distance(F, alone_l, alone_r))) > 3.0
+    joint_l, joint_r = pp_pair(stereo=4.0, stereo_top=128)
+    d = epipolar_distance(F, joint_l, joint_r)
+    assert float(np.max(d)) < 2.0, d  # together: a pair on each other's lines
+    # lines only: the points are chosen each on its own again
+    np.testing.assert_allclose(pp_pair(stereo_line=4.0)[1], alone_r)
+    with pytest.raises(ValueError, match="stereo_top must be >= 1"):
+        _model(False).set_run_time(stereo_top=0)
