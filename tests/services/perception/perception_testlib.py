@@ -22,7 +22,7 @@ from perception_runner import make_model
 
 from tests.conftest import RouterHandle, covgs_cmd, free_port, wait_until
 
-__all__ = ["HERE", "CAMERAS", "Bus", "PerceptionProc", "TrainerProc", "make_model", "make_dataset",
+__all__ = ["HERE", "CAMERAS", "K", "Bus", "PerceptionProc", "TrainerProc", "make_model", "make_dataset",
            "textured"]
 
 HERE = Path(__file__).resolve().parent
@@ -113,9 +113,11 @@ class Bus:
 
     # -- publishing
     def publish_set(self, frame_id: int, pixels: dict[str, np.ndarray] | None = None,
-                    episode: int = 0, self_masks: dict[str, np.ndarray] | None = None) -> float:
+                    episode: int = 0, self_masks: dict[str, np.ndarray] | None = None,
+                    poses: dict[str, np.ndarray] | None = None) -> float:
         """One image per camera with this frame id and the same (wall-clock) stamp
-        (``self_masks``: camera -> (H, W) bool, sent as the image's self mask)."""
+        (``self_masks``: camera -> (H, W) bool, sent as the image's self mask; ``poses``:
+        camera -> its T_world_cam, else none is sent)."""
         stamp = time.time()
         with self._lock:
             self.published[frame_id] = stamp
@@ -124,7 +126,8 @@ class Bus:
             mask = (self_masks or {}).get(cam)
             self._pubs[cam].put(encode(Image(
                 camera=cam, width=self.width, height=self.height, encoding="rgb8", data=data,
-                K=K, frame_id=frame_id, episode=episode, stamp=stamp,
+                K=K, T_world_cam=(poses or {}).get(cam), frame_id=frame_id, episode=episode,
+                stamp=stamp,
                 self_mask=None if mask is None else Image.pack_mask(mask))))
         return stamp
 

@@ -21,6 +21,7 @@ from covgs_shared.wire import encode
 from perception_testlib import (
     CAMERAS,
     Bus,
+    K,
     PerceptionProc,
     TrainerProc,
     make_dataset,
@@ -143,6 +144,26 @@ def test_no_features_on_the_robots_own_pixels(start: Start, bus: Bus, models: Mo
         assert np.isnan(b.error).all() == masked, (b.camera, b.name)
         assert len(b.scores) == (0 if masked else 1)
     assert bus.counters(svc.instance).get("process_errors", 0) == 0
+
+
+@pytest.mark.parametrize("stereo", [True, False])
+def test_calibrated_views_are_chosen_together_with_stereo_on(start: Start, bus: Bus,
+                                                             models: Models, stereo: bool) -> None:
+    """The images' K and T_world_cam reach the model: with ``stereo`` on, the two cameras'
+    point-to-point picks lie on each other's epipolar lines (a rectified pair: on one row)."""
+    from covgs_perception.learn.stereo import CameraModel, epipolar_distance, fundamental
+
+    start("--model", str(models["one"][0]), "--set", f"stereo={4 if stereo else 0}", "--set", "stereo_top=64")
+    T_b = np.eye(4)
+    T_b[0, 3] = 0.2
+    poses = {"a": np.eye(4), "b": T_b}
+    F = fundamental(CameraModel(K, poses["a"]), CameraModel(K, poses["b"]))
+    # camera b sees camera a's image 5 rows down: each feature's twin is off its line
+    shifted = {"a": bus.pixels["a"], "b": np.ascontiguousarray(np.roll(bus.pixels["a"], 5, 0))}
+    bus.publish_set(3, pixels=shifted, poses=poses)
+    pp = {b.camera: b.pixels for b in bus.wait_error(3).blocks if b.kind == "point_to_point"}
+    d = float(np.max(epipolar_distance(F, pp["a"], pp["b"])))
+    assert (d < 2.5) if stereo else (d > 5.0), d  # (1.8 and 14.6 px when written)
 
 
 def test_a_new_episode_drops_the_image_history(start: Start, bus: Bus, models: Models) -> None:
