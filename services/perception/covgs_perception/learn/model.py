@@ -157,8 +157,9 @@ class ModelConfig:
     # sigma (px, 640 x 480 view) of a point's epipolar distance (learn.stereo). The right
     # point-to-point instance is among a view's top 16 in 77-100% of the evaluation frames
     # and its top-1 in 37-84%; a right pair's points are 3-5 px from each other's lines, a
-    # wrong pair's 18-45 px. 0: each view on its own
-    stereo: float = 0.0
+    # wrong pair's 18-45 px. On the evaluation videos PP Acc rose in 3 of 4 cells by 6-8
+    # points (perception README, session 26). 0: each view on its own
+    stereo: float = 5.0
     stereo_line: float = 0.0  # the same for a line's endpoints (silhouette corners: looser)
     stereo_top: int = 16  # the candidates of each view the pair is chosen among
 

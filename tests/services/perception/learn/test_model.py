@@ -368,13 +368,13 @@ def test_two_calibrated_views_are_chosen_together_with_stereo_on() -> None:
         assert [s.constraint.kind for s in chosen["left"]] == ["point_to_point", "line_to_line"]
         return chosen["left"][0].pixels[0], chosen["right"][0].pixels[0]
 
-    alone_l, alone_r = pp_pair()
+    alone_l, alone_r = pp_pair(stereo=0.0)
     # each view alone: the (random) scorer's favourites, off each other's lines
     assert float(np.max(epipolar_distance(F, alone_l, alone_r))) > 3.0
     joint_l, joint_r = pp_pair(stereo=4.0, stereo_top=128)
     d = epipolar_distance(F, joint_l, joint_r)
     assert float(np.max(d)) < 2.0, d  # together: a pair on each other's lines
     # lines only: the points are chosen each on its own again
-    np.testing.assert_allclose(pp_pair(stereo_line=4.0)[1], alone_r)
+    np.testing.assert_allclose(pp_pair(stereo=0.0, stereo_line=4.0)[1], alone_r)
     with pytest.raises(ValueError, match="stereo_top must be >= 1"):
         _model(False).set_run_time(stereo_top=0)
