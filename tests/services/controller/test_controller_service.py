@@ -33,6 +33,16 @@ def test_lockstep_converges_with_one_command_per_frame(router, procs, watch, tmp
     assert s is not None and np.isfinite(s.condition) and s.condition >= 1.0
 
 
+def _a_new_episode_explores(watch) -> None:
+    """Reset the fake plant to a new target and see the controller explore it."""
+    seen = len(watch.states)
+    watch.ctl("new_episode")
+    wait_until(lambda: watch.plant_stats()["error_norm"] > 0.1, timeout=5, what="the new target")
+    watch.ctl("kick")
+    wait_until(lambda: any(s.phase == "EXPLORE" for s in watch.states[seen:]), timeout=10,
+               what="a new exploration")
+
+
 def test_a_new_episode_starts_over(router, procs, watch, tmp_path):
     """A sim reset (the errors' episode changes, frame numbers go on): a new grasp maps the
     joints to the errors differently, so the controller explores again and converges anew."""
@@ -40,12 +50,7 @@ def test_a_new_episode_starts_over(router, procs, watch, tmp_path):
     start_controller(procs, router, tmp_path, watch, "--errors", "oracle")
     watch.ctl("kick")
     wait_until(lambda: watch.phase() == "CONVERGED", timeout=40, what="CONVERGED")
-    seen = len(watch.states)
-    watch.ctl("new_episode")
-    wait_until(lambda: watch.plant_stats()["error_norm"] > 0.1, timeout=5, what="the new target")
-    watch.ctl("kick")
-    wait_until(lambda: any(s.phase == "EXPLORE" for s in watch.states[seen:]), timeout=10,
-               what="a new exploration")
+    _a_new_episode_explores(watch)
     wait_until(lambda: watch.phase() == "CONVERGED", timeout=40, what="CONVERGED again")
     assert watch.plant_stats()["error_norm"] < 0.004 * 1.5
     c = wait_until(lambda: (k := watch.counters()).get("episodes") and k, timeout=10,
@@ -81,12 +86,7 @@ def test_a_spent_budget_is_published_as_settled_and_a_new_episode_starts_over(ro
     assert watch.plant_stats()["error_norm"] > 0.004  # short of the tolerance
     cmd = watch.last_command()
     assert cmd is not None and not np.any(cmd.velocities)
-    seen = len(watch.states)
-    watch.ctl("new_episode")
-    wait_until(lambda: watch.plant_stats()["error_norm"] > 0.1, timeout=5, what="the new target")
-    watch.ctl("kick")
-    wait_until(lambda: any(x.phase == "EXPLORE" for x in watch.states[seen:]), timeout=10,
-               what="a new exploration")
+    _a_new_episode_explores(watch)
 
 
 def test_lockstep_waits_for_a_slow_error_source_without_holding(router, procs, watch, tmp_path):
