@@ -656,10 +656,7 @@ class TaskModel:
         masks = self_masks or {}
         cams = sorted(images)
         if cameras and self._stereo_geometry(cams, cameras) is not None:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(max_workers=len(cams),
-                                                thread_name_prefix="covgs-camera")
-            feats = dict(zip(cams, self._pool.map(
+            feats = dict(zip(cams, self._camera_pool(len(cams)).map(
                 lambda cam: self.features(np.asarray(images[cam]), cam, stamp, masks.get(cam)),
                 cams), strict=True))
             chosen = self.select_views(feats, cameras, top_p)
@@ -671,12 +668,14 @@ class TaskModel:
 
         if len(cams) < 2:
             return [s for cam in cams for s in one(cam)]
-        # the cameras in parallel: OpenCV and torch release the GIL, and each camera has its
-        # own extractor and history (about 1.6x faster for two cameras on 2 cores)
+        return [s for sel in self._camera_pool(len(cams)).map(one, cams) for s in sel]
+
+    def _camera_pool(self, n: int) -> ThreadPoolExecutor:
+        """The threads the cameras run in: OpenCV and torch release the GIL, and each camera
+        has its own extractor and history (about 1.6x faster for two cameras on 2 cores)."""
         if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=len(cams),
-                                            thread_name_prefix="covgs-camera")
-        return [s for sel in self._pool.map(one, cams) for s in sel]
+            self._pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="covgs-camera")
+        return self._pool
 
     def select(self, images: dict[str, np.ndarray], top_p: int = 1,
                stamp: float | None = None,
