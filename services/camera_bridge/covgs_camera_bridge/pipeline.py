@@ -183,8 +183,12 @@ class Pipeline:
             data, encoding = buf.reshape(-1), "jpeg"
         else:
             data, encoding = np.ascontiguousarray(bgr[..., ::-1]), "rgb8"
+        # a raw frame says how it is distorted (nil on the bus means "undistorted"), and the
+        # pose, when calibrated, lets perception check the views against each other
+        dist = self._calib.dist if np.any(self._calib.dist) else None
         return Image(camera=self.cfg.camera, width=w, height=h, encoding=encoding, data=data,
-                     K=self._K_bus, frame_id=frame.index, stamp=frame.stamp)
+                     K=self._K_bus, T_world_cam=self._calib.T_world_cam, dist=dist,
+                     frame_id=frame.index, stamp=frame.stamp)
 
     def _publish_loop(self) -> None:
         min_period = 1.0 / self.cfg.rate if self.cfg.rate > 0 and not self._is_file else 0.0

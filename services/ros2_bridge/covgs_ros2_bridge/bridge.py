@@ -137,10 +137,13 @@ class Ros2Bridge:
             self.counters.inc("ros.malformed")
             log.debug("%s", e)
             return
+        spec = self.spec.cameras[cam]
+        # ROS images are raw: their distortion travels with them (nil would mean undistorted)
+        dist = spec.calibration.dist if np.any(spec.calibration.dist) else None
         self._img_pubs[cam].put(Image(camera=cam, width=img.width, height=img.height,
                                       encoding=img.encoding, data=img.data, K=K,
-                                      stamp=img.stamp or now,
-                                      T_world_cam=self.spec.cameras[cam].T_world_cam))
+                                      stamp=img.stamp or now, dist=dist,
+                                      T_world_cam=spec.T_world_cam))
         self.counters.inc(f"ros.image.{cam}")
 
     def _on_describe(self, query: zenoh.Query) -> None:

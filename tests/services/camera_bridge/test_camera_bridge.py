@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 from covgs_camera_bridge.__main__ import main as camera_main
-from covgs_camera_bridge.calibration import CalibrationError, load_calibration
+from covgs_camera_bridge.calibration import CalibrationError, load_calibration, save_calibration
 from covgs_camera_bridge.pipeline import Pipeline, PipelineConfig
 from covgs_shared.bus import alive, open_session
 from covgs_shared.messages import Image
@@ -26,9 +26,18 @@ K_CV = np.array([[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]])
 DIST = np.array([[-0.3, 0.08, 0.0, 0.0, 0.0]])
 
 
+#: a camera 1.2 m up and 0.5 m back, looking down at 30 degrees (camera-frame points to world)
+T_WORLD_CAM = np.array([[1.0, 0.0, 0.0, 0.1],
+                        [0.0, -np.sin(np.pi / 6), np.cos(np.pi / 6), -0.5],
+                        [0.0, -np.cos(np.pi / 6), -np.sin(np.pi / 6), 1.2],
+                        [0.0, 0.0, 0.0, 1.0]])
+
+
 def write_calibration(path: Path, K: np.ndarray = K_CV, dist: np.ndarray = DIST,
-                      size: tuple[int, int] = (W, H)) -> Path:
-    """What cv2.calibrateCamera's sample program stores."""
+                      size: tuple[int, int] = (W, H), T_world_cam: np.ndarray | None = None
+                      ) -> Path:
+    """What cv2.calibrateCamera's sample program stores (and ``T_world_cam`` when given, as
+    ``covgs camera-extrinsics`` adds it)."""
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
     fs.write("calibration_time", "test")
     fs.write("image_width", size[0])
@@ -36,6 +45,8 @@ def write_calibration(path: Path, K: np.ndarray = K_CV, dist: np.ndarray = DIST,
     fs.write("camera_matrix", K)
     fs.write("distortion_coefficients", dist)
     fs.write("avg_reprojection_error", 0.2)
+    if T_world_cam is not None:
+        fs.write("T_world_cam", T_world_cam)
     fs.release()
     return path
 
@@ -96,16 +107,44 @@ def test_calibration_file_is_read_and_converted_to_pixel_corners(tmp_path: Path)
         cal.for_size(W, W)
 
 
-@pytest.mark.parametrize("broken", ["missing", "no_matrix", "bad_dist"])
+def test_a_camera_pose_in_the_calibration_file_is_kept_through_scaling_and_saving(
+        tmp_path: Path) -> None:
+    cal = load_calibration(write_calibration(tmp_path / "c.yaml", T_world_cam=T_WORLD_CAM))
+    assert cal.T_world_cam is not None
+    np.testing.assert_allclose(cal.T_world_cam, T_WORLD_CAM)
+    # another resolution or undistortion changes the pixels, never where the camera is
+    np.testing.assert_allclose(cal.for_size(W // 2, H // 2).T_world_cam, T_WORLD_CAM)
+    np.testing.assert_allclose(cal.undistorted()[0].T_world_cam, T_WORLD_CAM)
+    again = load_calibration(save_calibration(cal, tmp_path / "saved.yaml", note="x"))
+    np.testing.assert_allclose(again.T_world_cam, T_WORLD_CAM)
+    np.testing.assert_allclose(again.K, cal.K)
+    np.testing.assert_allclose(again.dist, cal.dist)
+    assert load_calibration(write_calibration(tmp_path / "none.yaml")).T_world_cam is None
+
+
+@pytest.mark.parametrize("broken", ["missing", "no_matrix", "bad_dist", "scaled_pose",
+                                    "projective_pose", "reflected_pose", "pose_not_4x4"])
 def test_bad_calibration_files_are_refused(tmp_path: Path, broken: str) -> None:
     path = tmp_path / "c.yaml"
+    bad_pose = T_WORLD_CAM.copy()
     if broken == "no_matrix":
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
         fs.write("image_width", W)
         fs.release()
     elif broken == "bad_dist":
         write_calibration(path, dist=np.zeros((1, 3)))
-    with pytest.raises(CalibrationError):
+    elif broken == "scaled_pose":
+        bad_pose[:3, :3] *= 1.01
+        write_calibration(path, T_world_cam=bad_pose)
+    elif broken == "projective_pose":
+        bad_pose[3, 0] = 0.1
+        write_calibration(path, T_world_cam=bad_pose)
+    elif broken == "reflected_pose":
+        bad_pose[:3, 0] *= -1.0
+        write_calibration(path, T_world_cam=bad_pose)
+    elif broken == "pose_not_4x4":
+        write_calibration(path, T_world_cam=T_WORLD_CAM[:3])
+    with pytest.raises(CalibrationError, match="T_world_cam" if "pose" in broken else None):
         load_calibration(path)
 
 
@@ -136,6 +175,7 @@ def test_undistort_publishes_the_undistorted_image_and_its_pinhole_K(tmp_path: P
     np.testing.assert_allclose(img.K[:2, 2], new_K[:2, 2] + 0.5)
     assert p.published_calibration is not None
     assert not np.any(p.published_calibration.dist)
+    assert img.dist is None  # undistorted: nil on the bus
 
 
 def test_jpeg_frames_decode_to_the_source_colours(tmp_path: Path) -> None:
@@ -150,6 +190,9 @@ def test_jpeg_frames_decode_to_the_source_colours(tmp_path: Path) -> None:
     blue = rgb[H - 8 :, 8:-8].reshape(-1, 3).mean(axis=0)
     assert blue[2] > 200 and blue[0] < 50  # blue stays blue: BGR was converted once, not twice
     np.testing.assert_allclose(img.K, K_CV + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+    # a raw frame tells its consumers how it is distorted
+    assert img.dist is not None
+    np.testing.assert_allclose(img.dist, DIST.reshape(-1))
 
 
 def test_a_slow_consumer_gets_the_newest_frame_not_a_backlog(tmp_path: Path) -> None:
@@ -184,7 +227,7 @@ def test_loop_restarts_the_file_and_keeps_counting(tmp_path: Path) -> None:
 def test_cli_publishes_frames_with_intrinsics_and_liveliness(router: RouterHandle,
                                                             tmp_path: Path) -> None:
     video = write_video(tmp_path / "v.avi", n=10)
-    calib = write_calibration(tmp_path / "c.yaml")
+    calib = write_calibration(tmp_path / "c.yaml", T_world_cam=T_WORLD_CAM)
     args = router.args("rig")
     keys = args.keys()
     session = open_session(args)
@@ -211,6 +254,9 @@ def test_cli_publishes_frames_with_intrinsics_and_liveliness(router: RouterHandl
         assert (last.camera, last.width, last.height, last.encoding) == ("front", W, H, "rgb8")
         np.testing.assert_allclose(last.K, K_CV + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
         assert last.data[H - 4, W // 2, 2] > 200  # blue, in RGB order
+        # the calibrated pose and the lens reach perception with every frame
+        np.testing.assert_allclose(last.T_world_cam, T_WORLD_CAM)
+        np.testing.assert_allclose(last.dist, DIST.reshape(-1))
         assert [f.seq for f in frames] == sorted({f.seq for f in frames})
         assert all(b.stamp >= a.stamp for a, b in zip(frames, frames[1:], strict=False))
         assert max(f.frame_id for f in frames) >= 10  # looped past the end of the file

@@ -370,6 +370,9 @@ def test_round_trip_through_the_bridge(router: RouterHandle, tmp_path: Path) -> 
         assert (img.camera, img.encoding, img.width, img.height) == ("front", "bgr8", IW, IH)
         np.testing.assert_array_equal(img.data, ros.pixels)
         np.testing.assert_allclose(img.K, K_CV + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+        # a raw ROS image carries its lens's distortion (nil on the bus means undistorted)
+        assert img.dist is not None
+        np.testing.assert_allclose(img.dist, [0.1, -0.05, 0.0, 0.0, 0.01])
         (d,) = query(session, keys.describe, RobotDescription)
         assert d.joint_names == JOINTS and d.cameras[0].name == "front"
 
