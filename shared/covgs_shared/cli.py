@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("covgs_shared.cli:bench_main", "run a benchmark and print its figures"),
     "bridge": ("covgs_shared.conformance:main", "check a robot bridge against the contract"),
     "camera-bridge": ("covgs_camera_bridge.__main__:main", "publish an OpenCV video source"),
+    "camera-extrinsics": ("covgs_camera_bridge.extrinsics:main",
+                          "a camera's pose from an image of a chessboard"),
     "ros2-bridge": ("covgs_ros2_bridge.__main__:main", "connect covgs to a ROS 2 robot"),
     "baseline": ("covgs_baselines.__main__:main", "trajectory replay and behaviour cloning baselines"),
     "demo": ("covgs_shared.demo:main", "the main job: record, train, serve, run trials, report"),

@@ -214,6 +214,7 @@ class PerceptionService:
         self._job_id = ""
         self._load_seq = 0
         self._episode: int | None = None  # of the last frame set processed
+        self._warned_poses = False  # the missing camera poses are logged once
         self._stop = threading.Event()
         self._overlay_pubs: dict[str, Any] = {}
         self.latencies: list[float] = []
@@ -324,6 +325,15 @@ class PerceptionService:
                                     None if img.dist is None else np.asarray(img.dist))
                    for cam, img in fs.images.items()
                    if img.K is not None and img.T_world_cam is not None}
+        if len(fs.images) > 1 and len(cameras) < len(fs.images):
+            # the views are then chosen apart; a real rig gets its poses from
+            # `covgs camera-extrinsics`, and this count says the rig has not
+            self.node.counters.inc("frames_without_camera_poses")
+            if not self._warned_poses:
+                self._warned_poses = True
+                log.warning("images of %s carry no T_world_cam: the views are chosen apart "
+                            "(stereo needs the cameras' poses)",
+                            ", ".join(sorted(set(fs.images) - set(cameras))))
         blocks = model.select(rgb, top_p=self._top_p, stamp=fs.stamp, self_masks=masks or None,
                               cameras=cameras or None)
         msg = GeometricError(

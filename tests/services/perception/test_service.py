@@ -153,7 +153,8 @@ def test_calibrated_views_are_chosen_together_with_stereo_on(start: Start, bus: 
     point-to-point picks lie on each other's epipolar lines (a rectified pair: on one row)."""
     from covgs_perception.learn.stereo import CameraModel, epipolar_distance, fundamental
 
-    start("--model", str(models["one"][0]), "--set", f"stereo={4 if stereo else 0}", "--set", "stereo_top=64")
+    svc = start("--model", str(models["one"][0]), "--set", f"stereo={4 if stereo else 0}",
+                "--set", "stereo_top=64")
     T_b = np.eye(4)
     T_b[0, 3] = 0.2
     poses = {"a": np.eye(4), "b": T_b}
@@ -164,6 +165,13 @@ def test_calibrated_views_are_chosen_together_with_stereo_on(start: Start, bus: 
     pp = {b.camera: b.pixels for b in bus.wait_error(3).blocks if b.kind == "point_to_point"}
     d = float(np.max(epipolar_distance(F, pp["a"], pp["b"])))
     assert (d < 2.5) if stereo else (d > 5.0), d  # (1.8 and 14.6 px when written)
+    # a set without the cameras' poses is served with the views apart, and counted
+    bus.publish_set(4, pixels=shifted)
+    pp = {b.camera: b.pixels for b in bus.wait_error(4).blocks if b.kind == "point_to_point"}
+    assert float(np.max(epipolar_distance(F, pp["a"], pp["b"]))) > 5.0
+    c = wait_until(lambda: (k := bus.counters(svc.instance)).get("errors_published", 0) >= 2 and k,
+                   what="the Status counting two errors")
+    assert c.get("frames_without_camera_poses") == 1
 
 
 def test_a_new_episode_drops_the_image_history(start: Start, bus: Bus, models: Models) -> None:
