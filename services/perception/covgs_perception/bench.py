@@ -193,6 +193,8 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
             controller = "off (--no-controller)"
         perception_argv = ["perception", "--model", model, "--task", ns.task,
                            "--threads", str(ns.threads), *session_argv]
+        for setting in ns.settings:
+            perception_argv += ["--set", setting]
         if cameras:
             perception_argv[1:1] = ["--cameras", ",".join(cameras)]
         procs.start("perception", _cli(*perception_argv), {"COVGS_INSTANCE": instance})
@@ -236,7 +238,7 @@ def run(ns: argparse.Namespace) -> dict[str, Any]:
             "config": {"seconds": ns.seconds, "width": ns.width, "height": ns.height,
                        "rate": ns.rate, "threads": ns.threads, "task": ns.task,
                        "model": model_note, "cameras": cameras, "controller": controller,
-                       "warmup": ns.warmup},
+                       "warmup": ns.warmup, "settings": list(ns.settings)},
             "latency_ms": _ms(reported),
             "latency_from_stamp_ms": _ms(from_stamp),
             "latency_from_image_receipt_ms": _ms(from_receipt),
@@ -268,7 +270,7 @@ def table(r: dict[str, Any]) -> str:
     rows = [
         ("setup", f"{len(c['cameras'])} cameras {c['width']}x{c['height']} at --camera-rate "
                   f"{c['rate']:g}; controller {c['controller']}; torch threads {c['threads']}"),
-        ("model", c["model"]),
+        ("model", c["model"] + (f" ({', '.join(c['settings'])})" if c.get("settings") else "")),
     ]
     for key, label in (("latency_ms", "latency (service's `latency`)"),
                        ("latency_from_stamp_ms", "latency (receipt - image stamp)"),
@@ -301,6 +303,9 @@ def main(argv: list[str] | None = None, prog: str = "covgs bench perception") ->
     ap.add_argument("--task", default="hammering")
     ap.add_argument("--threads", type=int, default=1, help="the service's --threads")
     ap.add_argument("--no-controller", action="store_true", help="do not start the controller")
+    ap.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                    help="a run-time setting of the model, passed to the service (repeatable): "
+                         "--set stereo=0")
     ap.add_argument("--json", dest="json_out", default=None, metavar="OUT", help="write the figures here")
     ns = ap.parse_args(argv)
     try:
