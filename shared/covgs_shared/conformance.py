@@ -292,6 +292,24 @@ def _check_joint_state(js: _Stream, d: RobotDescription, t0: float, t1: float,
     return out
 
 
+def _distortion_problems(img: Image, cam: Any) -> list[str]:
+    """An image's lens and pose against describe's: nil distortion on an image means it is
+    undistorted, so a raw image whose distortion is not sent would be read as a pinhole one."""
+    stated = np.asarray(cam.dist, np.float64).reshape(-1)
+    sent = None if img.dist is None else np.asarray(img.dist, np.float64).reshape(-1)
+    p = []
+    if np.any(stated):
+        if sent is None or sent.shape != stated.shape or not np.allclose(sent, stated):
+            p.append("dist differs from describe (a raw image sends its distortion; nil means "
+                     "undistorted)")
+    elif sent is not None and np.any(sent):
+        p.append("dist on the images, but describe says undistorted")
+    if (cam.T_world_cam is not None and img.T_world_cam is not None
+            and not np.allclose(img.T_world_cam, cam.T_world_cam, atol=1e-6)):
+        p.append("T_world_cam differs from describe")
+    return p
+
+
 def _check_camera(stream: _Stream, cam: Any, d: RobotDescription, t0: float, t1: float,
                   opt: CheckOptions) -> list[CheckResult]:
     name = f"camera.{cam.name}"
@@ -316,6 +334,7 @@ def _check_camera(stream: _Stream, cam: Any, d: RobotDescription, t0: float, t1:
         problems.append(f"{last.width}x{last.height}, describe says {cam.width}x{cam.height}")
     if not np.allclose(last.K, cam.K, rtol=1e-6, atol=1e-6):
         problems.append("K differs from describe")
+    problems += _distortion_problems(last, cam)
     if np.any(np.diff([m.seq for m in imgs]) <= 0):
         problems.append("seq does not increase")
     stamps = np.array([m.stamp for m in imgs])
@@ -332,7 +351,7 @@ def _check_camera(stream: _Stream, cam: Any, d: RobotDescription, t0: float, t1:
         problems.append(str(e))
     out.append(CheckResult(f"{name}.image", FAIL if problems else PASS,
                            "; ".join(problems) or f"{last.width}x{last.height} {last.encoding}, "
-                           "K matches describe"))
+                           "K and dist match describe"))
     return out
 
 

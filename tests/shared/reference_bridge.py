@@ -21,7 +21,8 @@ from covgs_shared.bus import Node, SessionArgs, add_session_args
 from covgs_shared.messages import CameraInfo, Image, JointCommand, JointState, RobotDescription
 from covgs_shared.procs import StopSignal
 
-FAULTS = ("none", "ignore-ttl", "slow", "bad-describe", "ignore-controller", "obey-late")
+FAULTS = ("none", "ignore-ttl", "slow", "bad-describe", "ignore-controller", "obey-late",
+          "undeclared-dist")
 
 JOINTS = ["j1", "j2", "j3"]
 LOWER = np.array([-2.0, -2.0, -2.0])
@@ -30,6 +31,7 @@ MAX_VEL = np.array([1.0, 1.0, 1.0])
 TTL_MAX = 2.0
 W, H = 64, 48
 K = np.array([[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]])
+DIST = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])  # a raw camera: its images carry this
 
 
 class ReferenceBridge:
@@ -52,7 +54,7 @@ class ReferenceBridge:
             max_velocity=MAX_VEL, joint_state_rate_hz=rate, command_ttl_max=TTL_MAX,
             cameras=[CameraInfo(name="cam0", width=W, height=H,
                                 K=K * (1.1 if fault == "bad-describe" else 1.0),
-                                dist=np.zeros(5), rate_hz=camera_rate)])
+                                dist=DIST, rate_hz=camera_rate)])
         self.js_pub = self.node.publisher(self.keys.joint_state, JointState)
         self.img_pub = self.node.publisher(self.keys.image("cam0"), Image)
         self.node.subscribe(self.keys.cmd_joint_velocity, JointCommand, self._on_command)
@@ -119,7 +121,8 @@ class ReferenceBridge:
         while not self._stop.wait(1.0 / self.camera_rate):
             img = np.full((H, W, 3), n % 256, dtype=np.uint8)
             self.img_pub.put(Image(camera="cam0", width=W, height=H, encoding="rgb8", data=img,
-                                   K=K, frame_id=n))
+                                   K=K, frame_id=n,
+                                   dist=None if self.fault == "undeclared-dist" else DIST))
             n += 1
 
     def start(self) -> None:

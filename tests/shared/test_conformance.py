@@ -125,6 +125,16 @@ def test_intrinsics_disagreeing_with_describe_fail(router: RouterHandle, bridge_
     assert results["camera.cam0.rate"].status == "PASS"
 
 
+def test_raw_images_without_their_distortion_fail(router: RouterHandle, bridge_factory) -> None:  # type: ignore[no-untyped-def]
+    """describe states a distorted lens, the images say nothing: a consumer would take them for
+    undistorted ones."""
+    bridge_factory("nodist", fault="undeclared-dist")
+    results = by_name(run_checks(router.args(), "nodist", only=["cameras"]))
+    assert results["camera.cam0.image"].status == "FAIL"
+    assert "dist differs" in results["camera.cam0.image"].detail
+    assert "K differs" not in results["camera.cam0.image"].detail
+
+
 def test_strict_liveliness_catches_a_bridge_that_waits_for_ttl(router: RouterHandle, bridge_factory) -> None:  # type: ignore[no-untyped-def]
     bridge_factory("deaf", fault="ignore-controller")
     opt = CheckOptions(long_ttl=0.8)
