@@ -148,8 +148,10 @@ class ModelConfig:
     # demonstration's end, where the tool point sits on that goal point; the tool is rigid,
     # so the right tool line lies near the right tool point in every frame (on the head, by
     # the face), and the ones far from it lie on the robot, the handle or the background.
-    # Needs a point-to-point constraint before the line's in the task. 0: off
-    couple: float = 0.0
+    # Needs a point-to-point constraint before the line's in the task. With stereo on, LL Acc
+    # on the evaluation videos A 5.0 -> 17.9, C 36.3 -> 52.7% (B -1.6, D -0.7 points), the
+    # line right more often in the trials (perception README, session 27). 0: off
+    couple: float = 1.0
     couple_radius: float = 32.0  # px, 640 x 480 view; capped at three times it (about a head)
     # run time, > 0 with two calibrated views (select_views; the service, from the images' K
     # and T_world_cam): each constraint's picks in the two images are chosen together, the
