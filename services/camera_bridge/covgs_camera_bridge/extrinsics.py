@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -160,7 +160,8 @@ def main(argv: list[str], prog: str = "covgs camera-extrinsics") -> int:
     p = argparse.ArgumentParser(prog=prog, description="A camera's T_world_cam from one image "
                                 "of a chessboard; writes the calibration file with it added.")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--image", help="a still image from the camera")
+    src.add_argument("--image", help="a still image straight from the camera (raw: the "
+                     "calibration's distortion is applied)")
     src.add_argument("--source", help="a device index, video file or stream URL: its first "
                      "frame with the whole board is used")
     p.add_argument("--frames", type=int, default=100, help="frames of --source to search")
@@ -205,9 +206,8 @@ def main(argv: list[str], prog: str = "covgs camera-extrinsics") -> int:
               file=sys.stderr)
         return 1
     T_world_cam = T_world_cam_from_board(T_world_board, fit.T_cam_board)
-    out = Calibration(K=calib.K, dist=calib.dist, width=calib.width, height=calib.height,
-                      T_world_cam=T_world_cam)
-    save_calibration(out, ns.out, extrinsics_rms_px=fit.rms_px)
+    save_calibration(replace(calib, T_world_cam=T_world_cam), ns.out,
+                     extrinsics_rms_px=fit.rms_px)
     if ns.show:
         drawn = bgr.copy()
         cv2.drawChessboardCorners(drawn, ns.board, fit.corners_px.astype(np.float32)
