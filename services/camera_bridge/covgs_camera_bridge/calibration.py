@@ -34,6 +34,11 @@ class Calibration:
     height: int
     T_world_cam: np.ndarray | None = None  # 4x4 rigid, when the camera's pose is known
 
+    def image_dist(self) -> np.ndarray | None:
+        """``Image.dist`` for frames with this calibration: the coefficients of a raw lens,
+        nil for a pinhole one (nil on the bus means the image is undistorted)."""
+        return self.dist if np.any(self.dist) else None
+
     def for_size(self, width: int, height: int) -> Calibration:
         """The same lens at another resolution of the same aspect ratio (a scaled stream)."""
         if (width, height) == (self.width, self.height):

@@ -183,11 +183,10 @@ class Pipeline:
             data, encoding = buf.reshape(-1), "jpeg"
         else:
             data, encoding = np.ascontiguousarray(bgr[..., ::-1]), "rgb8"
-        # a raw frame says how it is distorted (nil on the bus means "undistorted"), and the
-        # pose, when calibrated, lets perception check the views against each other
-        dist = self._calib.dist if np.any(self._calib.dist) else None
+        # the pose, when calibrated, lets perception check the views against each other
         return Image(camera=self.cfg.camera, width=w, height=h, encoding=encoding, data=data,
-                     K=self._K_bus, T_world_cam=self._calib.T_world_cam, dist=dist,
+                     K=self._K_bus, T_world_cam=self._calib.T_world_cam,
+                     dist=self._calib.image_dist(),
                      frame_id=frame.index, stamp=frame.stamp)
 
     def _publish_loop(self) -> None:

@@ -138,11 +138,10 @@ class Ros2Bridge:
             log.debug("%s", e)
             return
         spec = self.spec.cameras[cam]
-        # ROS images are raw: their distortion travels with them (nil would mean undistorted)
-        dist = spec.calibration.dist if np.any(spec.calibration.dist) else None
+        # ROS images are raw: their distortion travels with them
         self._img_pubs[cam].put(Image(camera=cam, width=img.width, height=img.height,
                                       encoding=img.encoding, data=img.data, K=K,
-                                      stamp=img.stamp or now, dist=dist,
+                                      stamp=img.stamp or now, dist=spec.calibration.image_dist(),
                                       T_world_cam=spec.T_world_cam))
         self.counters.inc(f"ros.image.{cam}")
 
