@@ -37,6 +37,7 @@ class Features:
     motion: np.ndarray | None = None
     xy_before: np.ndarray | None = None  # (N, 2) in the camera's previous image, NaN if lost
     line_image: np.ndarray | None = None  # the image at half resolution (line_image())
+    gray: np.ndarray | None = None  # (H, W) uint8, the image itself (a line's edges: learn.edges)
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
@@ -45,7 +46,7 @@ class Features:
         m = None if self.motion is None else self.motion[idx]
         b = None if self.xy_before is None else self.xy_before[idx]
         return Features(self.xy[idx], self.desc[idx], self.patches[idx], self.size, m, b,
-                        self.line_image)
+                        self.line_image, self.gray)
 
     def motion_or_zero(self) -> np.ndarray:
         return np.zeros(len(self), np.float32) if self.motion is None else self.motion

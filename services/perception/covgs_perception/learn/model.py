@@ -50,7 +50,7 @@ from covgs_shared import geometry
 from covgs_shared.messages import ConstraintBlock
 from covgs_shared.task import ConstraintSpec, TaskSpec
 
-from covgs_perception.learn import graphs, stereo
+from covgs_perception.learn import edges, graphs, stereo
 from covgs_perception.learn.features import (
     MOTION_DT,
     FeatureExtractor,
@@ -164,13 +164,26 @@ class ModelConfig:
     stereo: float = 5.0
     stereo_line: float = 0.0  # the same for a line's endpoints (silhouette corners: looser)
     stereo_top: int = 16  # the candidates of each view the pair is chosen among
+    # run time, >= 0: the chosen line-to-line tool line's direction refined to the image's
+    # edges within this many px (640 x 480 view) of it (learn.edges): a wrong top-1 tool
+    # line is mostly a short segment near the face whose corners do not lie along the head,
+    # and the head's long edges pass right by it. It turns about its midpoint to the edges'
+    # dominant orientation within line_snap_window degrees of its own, unless that lies
+    # within line_snap_keep of it. The target's line is left alone (the nail's head rim pulls
+    # an edge fit off its axis, session 26). With 15, LL Acc on the evaluation videos rose in
+    # every cell (A 17.9 -> 28.4, B 73.4 -> 78.2, C 52.7 -> 63.2, D 66.8 -> 73.6%) and the
+    # trials did not (Table III 7 -> 5 of 40; perception README, session 28). 0: off
+    line_snap: float = 0.0
+    line_snap_window: float = 45.0
+    line_snap_keep: float = 5.0
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
             "vote_smooth", "target_vote", "target_hold", "target_hold_arm", "self_mask",
-            "couple", "couple_radius", "stereo", "stereo_line", "stereo_top")
+            "couple", "couple_radius", "stereo", "stereo_line", "stereo_top", "line_snap",
+            "line_snap_window", "line_snap_keep")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -197,6 +210,8 @@ def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
             raise ValueError(f"vote_smooth must be < 1 (the followed pixels' share), got {value!r}")
         if key in ("vote_radius", "couple_radius") and v <= 0:
             raise ValueError(f"{key} must be > 0, got {value!r}")
+        if key == "line_snap_window" and not 0 < v < 90:
+            raise ValueError(f"line_snap_window must be in (0, 90) degrees, got {value!r}")
         setattr(new, key, v)
     return new
 
@@ -392,9 +407,13 @@ class TaskModel:
             image, self_mask if self.cfg.self_mask > 0 else None)
         if self.cfg.line_pixels:
             feats.line_image = line_image(np.asarray(image))
+        gray = None
+        if self.cfg.line_snap > 0:
+            gray = feats.gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
         if not self.keeps_history:
             return feats
-        gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+        if gray is None:
+            gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
         prev = self._previous.get(camera)
         self._previous[camera] = (stamp, gray)
         if self.cfg.use_motion:
@@ -600,6 +619,14 @@ class TaskModel:
         if voted is not None:
             px = px.copy()
             px[0] = voted
+        if self.cfg.line_snap > 0 and c.kind == "line_to_line" and feats.gray is not None:
+            tool = list(groups[0])
+            px = px.copy()
+            px[0, tool[0]], px[0, tool[1]] = edges.snap_line(
+                feats.gray, px[0, tool[0]], px[0, tool[1]],
+                self.cfg.line_snap * _px_scale(feats), self.cfg.line_snap_window,
+                self.cfg.line_snap_keep)
+            px = graphs.orient_lines(px, c.kind)  # a turned line may now point up the image
         if c.kind == "point_to_point" and v.tool_point is None:
             v.tool_point = px[0, groups[0][0]]
         v.out.append(Selection(c, v.camera, inst, px, r.probs[top].numpy().astype(np.float64),

@@ -378,3 +378,32 @@ def test_two_calibrated_views_are_chosen_together_with_stereo_on() -> None:
     np.testing.assert_allclose(pp_pair(stereo=0.0, stereo_line=4.0)[1], alone_r)
     with pytest.raises(ValueError, match="stereo_top must be >= 1"):
         _model(False).set_run_time(stereo_top=0)
+
+
+def test_line_snap_turns_the_chosen_tool_line_to_the_edges_and_nothing_else() -> None:
+    import cv2
+    from covgs_perception.learn import edges
+
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+
+    def select(snap: float) -> tuple:
+        m = _model(False, stick=0.0)
+        m.set_run_time(line_snap=snap)
+        return m.select_features(m.features(img, "cam0", 1.0), "cam0", top_p=3)
+
+    pp, ll = select(0.0)
+    pp2, ll2 = select(15.0)
+    np.testing.assert_array_equal(pp.pixels, pp2.pixels)  # points are not lines
+    np.testing.assert_array_equal(ll.inst, ll2.inst)  # the same choice...
+    np.testing.assert_array_equal(ll.pixels[1:], ll2.pixels[1:])  # ...only its first refined
+    np.testing.assert_array_equal(ll.pixels[0, 2:], ll2.pixels[0, 2:])  # the target's line stays
+    scale = float(np.hypot(*img.shape[1::-1])) / 800.0
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    a, b = edges.snap_line(gray, ll.pixels[0, 0], ll.pixels[0, 1], 15 * scale, 45, 5)
+    got = ll2.pixels[0, :2]
+    assert not np.allclose(ll.pixels[0, :2], got)  # this frame's favourite does turn
+    assert {tuple(np.round(p, 6)) for p in got} == {tuple(np.round(p, 6)) for p in (a, b)}
+    assert got[0, 1] <= got[1, 1]  # still listed down the image
+    np.testing.assert_allclose(ll2.error, ll2.constraint.error(ll2.pixels))  # psi of what is sent
+    with pytest.raises(ValueError, match="line_snap_window must be in"):
+        _model(False).set_run_time(line_snap_window=90)
