@@ -82,8 +82,8 @@ def edge_direction(gray: np.ndarray, a: np.ndarray, b: np.ndarray, band_px: floa
     keep = np.abs(rel) <= window_deg
     if not keep.any():
         return None
-    edges = np.arange(-window_deg, window_deg + 1e-9, _BIN_DEG)
-    hist, _ = np.histogram(rel[keep], bins=edges, weights=mag[keep])
+    bins = np.arange(-window_deg, window_deg + 1e-9, _BIN_DEG)
+    hist, _ = np.histogram(rel[keep], bins=bins, weights=mag[keep])
     hist = np.convolve(hist, _KERNEL, mode="same")
     k = int(np.argmax(hist))
     # the peak between bins: the parabola through it and its neighbours
@@ -92,7 +92,7 @@ def edge_direction(gray: np.ndarray, a: np.ndarray, b: np.ndarray, band_px: floa
         lo, mid, hi = hist[k - 1], hist[k], hist[k + 1]
         den = lo - 2.0 * mid + hi
         frac = float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5)) if den < 0 else 0.0
-    return float(edges[k] + (0.5 + frac) * _BIN_DEG)
+    return float(bins[k] + (0.5 + frac) * _BIN_DEG)
 
 
 def snap_line(gray: np.ndarray, a: np.ndarray, b: np.ndarray, band_px: float,
