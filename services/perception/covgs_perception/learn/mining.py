@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -94,7 +95,7 @@ class MiningConfig:
         none under 4 px or its own value: keypoints are not located better than that."""
         if abs(f - 1.0) < 1e-9:
             return self
-        px = {k: max(getattr(self, k) * f, min(getattr(self, k), 4.0)) for k in PIXEL_FIELDS}
+        px: dict[str, Any] = {k: max(getattr(self, k) * f, min(getattr(self, k), 4.0)) for k in PIXEL_FIELDS}
         return dataclasses.replace(self, cell_px=max(1, round(self.cell_px * f)), **px)
 
 
