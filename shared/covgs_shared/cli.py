@@ -42,6 +42,7 @@ EVALS: dict[str, tuple[str, str]] = {
     "trials": ("covgs_controller.trials:main", "robot trials with random grasps"),
     "budget-replay": ("covgs_controller.budget_replay:main",
                       "the controller's --budget replayed on trial records made without it"),
+    "compare": ("covgs_controller.compare:main", "two sets of trial records, paired by grasp"),
     "labels": ("covgs_perception.learn.label_report:labels_main",
                "the demonstrations' training labels against the truth"),
     "self-mask": ("covgs_perception.learn.self_mask_eval:main",
