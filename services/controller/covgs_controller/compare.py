@@ -35,7 +35,6 @@ class Side:
     """One side's trials, keyed by (hammer, seed)."""
 
     trials: dict[tuple[str, int], dict[str, Any]] = field(default_factory=dict)
-    files: list[str] = field(default_factory=list)
 
 
 def load_side(paths: list[str]) -> Side:
@@ -54,7 +53,6 @@ def load_side(paths: list[str]) -> Side:
                 if key in side.trials:
                     raise ValueError(f"{path}: hammer {key[0]} seed {key[1]} is in the records twice")
                 side.trials[key] = d
-        side.files.append(str(path))
     return side
 
 
