@@ -86,8 +86,10 @@ def summarise(trials: list[dict[str, Any]], kinds: list[str]) -> dict[str, Any]:
     """One side's figures over ``trials`` (see the module doc)."""
     dist = [1e3 * float(d["distance_m"]) for d in trials]
     ang = [float(d["angle_deg"]) for d in trials]
-    right = {k: {g: _share([right_by_phase(d, k)[g] for d in trials])
-                 for g in ("all", *PHASE_GROUPS)} for k in kinds}
+    right = {}
+    for k in kinds:
+        counts = [right_by_phase(d, k) for d in trials]
+        right[k] = {g: _share([c[g] for c in counts]) for g in ("all", *PHASE_GROUPS)}
     return {"trials": len(trials), "successes": sum(bool(d["success"]) for d in trials),
             "reached": sum(int(d.get("success_frames", 0)) > 0 for d in trials),
             "median_distance_mm": float(np.median(dist)) if dist else float("nan"),
