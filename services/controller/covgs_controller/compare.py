@@ -49,7 +49,10 @@ def load_side(paths: list[str]) -> Side:
             raise ValueError(f"{path}: not a trial record ({e})") from e
         for res in results:
             for d in res.get("details", []):
-                key = (str(res["hammer"]), int(d["seed"]))
+                try:
+                    key = (str(res["hammer"]), int(d["seed"]))
+                except (KeyError, TypeError, ValueError) as e:
+                    raise ValueError(f"{path}: a trial without its hammer or seed ({e!r})") from e
                 if key in side.trials:
                     raise ValueError(f"{path}: hammer {key[0]} seed {key[1]} is in the records twice")
                 side.trials[key] = d

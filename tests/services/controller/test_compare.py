@@ -66,6 +66,9 @@ def test_bad_records_are_refused_with_the_file_named(tmp_path):
     twice = _record(tmp_path / "t.json", "A", [_trial(3, False, 1.0, [], [])] * 2)
     with pytest.raises(ValueError, match="seed 3 is in the records twice"):
         load_side([twice])
+    no_seed = _record(tmp_path / "s.json", "A", [{"trial": 0, "success": False}])
+    with pytest.raises(ValueError, match="s.json: a trial without its hammer or seed"):
+        load_side([no_seed])
     a = load_side([_record(tmp_path / "a.json", "A", [_trial(0, False, 1.0, [], [])])])
     c = load_side([_record(tmp_path / "c.json", "C", [_trial(0, False, 1.0, [], [])])])
     with pytest.raises(ValueError, match="no trial of --new has a twin"):
