@@ -3,7 +3,11 @@
 A frame's top-1 selection is *correct* by :func:`covgs_shared.judge.correct` (the test of
 issue 4). Acc of a video is the share of correct frames; ConAcc the lag-1 autocorrelation of the norm of
 the selected constraint's error over the video (:func:`conacc`). A video here is one camera
-of one episode (selection is per camera). Methods: ``covgs`` (the model), ``random`` (a
+of one episode (selection is per camera). *Acc, all views* is the share of an episode's
+frames whose selection is correct in every camera at once: the test the trials' judge
+applies to each error frame (``covgs eval trials``, "selection right"), so it is the figure
+that carries over to Table III; with two views right in a share p each, independently, it
+would be p^2. Methods: ``covgs`` (the model), ``random`` (a
 uniformly random instance of the frame) and ``hand_tracking`` (the right features picked on
 the first frame from the truth, then tracked with pyramidal Lucas-Kanade; never re-picked).
 """
@@ -105,7 +109,7 @@ class VideoResult:
     method: str
     hammer: str
     constraint: str
-    video: str
+    video: str  # "<dataset>#<episode>/<camera>"
     correct: list[bool] = field(default_factory=list)
     norms: list[float] = field(default_factory=list)
     z0: list[float] = field(default_factory=list)
@@ -178,6 +182,27 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
             "per_video": per_video}
 
 
+def all_views_acc(views: list[VideoResult]) -> list[float]:
+    """Per episode, the share of its frames correct in every camera at once.
+
+    ``views``: one method's, hammer's and constraint's results, one per (episode, camera);
+    the cameras of an episode are matched by their ``video`` name less the camera.
+
+    Shapes: each ``correct`` of an episode's cameras has that episode's frame count.
+    """
+    episodes: dict[str, list[list[bool]]] = {}
+    for r in views:
+        episodes.setdefault(r.video.rsplit("/", 1)[0], []).append(r.correct)
+    out = []
+    for name, cams in sorted(episodes.items()):
+        if len({len(c) for c in cams}) != 1:
+            raise ValueError(f"episode {name}: its cameras were judged on "
+                             f"{sorted(len(c) for c in cams)} frames, not one count")
+        if cams[0]:
+            out.append(float(np.mean(np.all(np.asarray(cams, bool), axis=0))))
+    return out
+
+
 def summarise(per_video: list[VideoResult]) -> list[dict[str, Any]]:
     groups: dict[tuple[str, str, str], list[VideoResult]] = {}
     for r in per_video:
@@ -185,12 +210,15 @@ def summarise(per_video: list[VideoResult]) -> list[dict[str, Any]]:
     out = []
     for (m, h, c), rs in sorted(groups.items()):
         accs = [float(np.mean(r.correct)) for r in rs if r.correct]
+        joint = all_views_acc(rs)
         cons = [conacc(r.norms) for r in rs if r.norms]
         cons = [x for x in cons if np.isfinite(x)]
         out.append({
             "method": m, "hammer": h, "constraint": c,
             "acc": float(np.mean(accs)) if accs else float("nan"),
             "acc_std": float(np.std(accs)) if accs else float("nan"),
+            "acc_all_views": float(np.mean(joint)) if joint else float("nan"),
+            "acc_all_views_std": float(np.std(joint)) if joint else float("nan"),
             "conacc": float(np.mean(cons)) if cons else float("nan"),
             "conacc_std": float(np.std(cons)) if cons else float("nan"),
             "frames": int(sum(len(r.correct) for r in rs)), "videos": len(rs),
@@ -207,16 +235,23 @@ PAPER = {("A", "point_to_point"): 1.0, ("A", "line_to_line"): 0.954,
 
 
 def report_table(results: list[dict[str, Any]]) -> str:
-    rows = ["| hammer | constraint | method | Acc | ConAcc | frames | paper Acc |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| hammer | constraint | method | Acc | Acc, all views | ConAcc | frames | paper Acc |",
+            "|---|---|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: (r["hammer"], r["constraint"], r["method"])):
         paper = PAPER.get((r["hammer"], r["constraint"]))
         rows.append(
             f"| {r['hammer']} | {r['constraint']} | {r['method']} | "
-            f"{100 * r['acc']:.1f}% ± {100 * r['acc_std']:.1f} | "
+            f"{100 * r['acc']:.1f}% ± {100 * r['acc_std']:.1f} | {_all_views(r)} | "
             f"{r['conacc']:.2f} ± {r['conacc_std']:.2f} | {r['frames']} | "
             f"{'' if paper is None or r['method'] != 'covgs' else f'{100 * paper:.1f}%'} |")
     return "\n".join(rows)
+
+
+def _all_views(r: dict[str, Any]) -> str:
+    # a record of a file written before the field existed has none
+    if "acc_all_views" not in r:
+        return ""
+    return f"{100 * r['acc_all_views']:.1f}% ± {100 * r['acc_all_views_std']:.1f}"
 
 
 def write_report(ev: dict[str, Any], json_path: Path, model_info: dict[str, Any]) -> Path:
