@@ -11,11 +11,6 @@
    when they are installed);
 7. write the report (Markdown and HTML) and print the results table.
 
-Two lanes of stages share the machine (:class:`Lanes`): while the model trains, the second
-lane records the evaluation videos and runs the trials that need no model (the oracle's and
-the baselines'); while the learned trials run, it evaluates the selection. The report's
-timing table gives each stage's start, so the overlap shows.
-
 Presets: ``quick`` (the default of ``make demo``: fewer, shorter demonstrations and fewer
 training steps; still learned, never a shipped answer) and ``full`` (the paper's scale: 10
 demonstrations per hammer, 5 evaluation videos, 10 trials per hammer).
@@ -32,18 +27,13 @@ import shlex
 import signal
 import subprocess
 import sys
-import threading
 import time
-from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from covgs_shared.procs import covgs_argv as covgs
 from covgs_shared.procs import free_port
-
-T = TypeVar("T")
 
 HAMMERS_TRAIN = ("A", "B", "C")
 HAMMERS_ALL = ("A", "B", "C", "D")
@@ -81,28 +71,16 @@ PRESETS = {
 
 
 class Stages:
-    """Runs the steps, times them, keeps their logs. Safe to use from two threads at once:
-    the demo runs its second lane (:class:`Lanes`) beside the first."""
+    """Runs the steps, times them, keeps their logs."""
 
     def __init__(self, out: Path) -> None:
         self.out = out
         self.logs = out / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
-        self.t0 = time.monotonic()
-        self.timing: list[tuple[str, float, float]] = []  # (stage, started s after t0, seconds)
-        self._lock = threading.Lock()
+        self.timing: list[tuple[str, float]] = []
 
     def say(self, text: str) -> None:
-        with self._lock:
-            print(f"[demo] {text}", flush=True)
-
-    def record(self, name: str, started: float) -> float:
-        """Time the stage ``name`` that began at ``started`` (``time.monotonic()``) as ending
-        now; returns its seconds."""
-        dt = time.monotonic() - started
-        with self._lock:
-            self.timing.append((name, started - self.t0, dt))
-        return dt
+        print(f"[demo] {text}", flush=True)
 
     def run(self, name: str, argv: list[str], quiet: bool = True, check: bool = True) -> int:
         log = self.logs / f"{name}.log"
@@ -115,42 +93,12 @@ class Stages:
                 rc = subprocess.call(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
             else:
                 rc = subprocess.call(argv, stdin=subprocess.DEVNULL)
-        dt = self.record(name, t0)
+        dt = time.monotonic() - t0
+        self.timing.append((name, dt))
         if rc != 0 and check:
             tail = log.read_text()[-2000:] if quiet else ""
             raise RuntimeError(f"{name} failed with code {rc} after {dt:.0f}s; log {log}\n{tail}")
         return rc
-
-
-class Lanes:
-    """A second lane of stages beside the main one: the work that does not wait for the
-    model (the evaluation videos, the oracle's and the baselines' trials) runs while the
-    model trains, and the selection's evaluation while the learned trials run.
-
-    Why: the quick preset trains one model in one process with one thread, and the
-    selection's evaluation takes one thread, so one of the two cores sat idle through both;
-    the trials are lockstep, so sharing the cores changes their wall time, not their results.
-
-    Work is done in the order it is handed in; :meth:`wait` gives its result or raises its
-    error. On leaving the ``with`` block after an error, work not yet started is dropped
-    (the stage running finishes first: a subprocess is not cut off half way).
-    """
-
-    def __init__(self) -> None:
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="demo-lane")
-
-    def __enter__(self) -> Lanes:
-        return self
-
-    def beside(self, fn: Callable[..., T], *args: Any) -> Future[T]:
-        return self._pool.submit(fn, *args)
-
-    @staticmethod
-    def wait(work: Future[T]) -> T:
-        return work.result()
-
-    def __exit__(self, exc_type: object, *exc: object) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=exc_type is not None)
 
 
 def _dataset_ready(path: Path, episodes: int, **recorded: Any) -> bool:
@@ -168,9 +116,8 @@ def _dataset_ready(path: Path, episodes: int, **recorded: Any) -> bool:
         return False
 
 
-def record_human(st: Stages, preset: Preset, data: Path, seed: int) -> list[Path]:
-    """The human demonstrations of the training hammers (what training needs)."""
-    human = []
+def record_all(st: Stages, preset: Preset, data: Path, seed: int) -> tuple[list[Path], list[Path]]:
+    human, robot = [], []
     for i, h in enumerate(HAMMERS_TRAIN):
         d = data / f"human-{h}"
         # (recorded with one demonstrator before session 12: recorded again)
@@ -182,12 +129,6 @@ def record_human(st: Stages, preset: Preset, data: Path, seed: int) -> list[Path
                 "--min-frames", str(preset.demo_frames[0]), "--max-frames", str(preset.demo_frames[1]),
                 "--width", str(DEMO_SIZE[0]), "--height", str(DEMO_SIZE[1])))
         human.append(d)
-    return human
-
-
-def record_eval(st: Stages, preset: Preset, data: Path, seed: int) -> list[Path]:
-    """The robot's random-motion evaluation videos of every hammer."""
-    robot = []
     for i, h in enumerate(HAMMERS_ALL):
         d = data / f"eval-{h}"
         if not _dataset_ready(d, preset.eval_videos):
@@ -198,7 +139,7 @@ def record_eval(st: Stages, preset: Preset, data: Path, seed: int) -> list[Path]
                 "--min-frames", str(preset.eval_frames[0]), "--max-frames", str(preset.eval_frames[1]),
                 "--width", str(DEMO_SIZE[0]), "--height", str(DEMO_SIZE[1])))
         robot.append(d)
-    return robot
+    return human, robot
 
 
 def prepare_baselines(st: Stages, preset: Preset, out: Path, seed: int) -> list[tuple[str, list[str]]]:
@@ -321,70 +262,6 @@ def perception_model(endpoint: str, root: str) -> str:
     return ""
 
 
-def train_and_serve(st: Stages, preset: Preset, out: Path, ns: argparse.Namespace,
-                    human: list[Path]) -> tuple[Path, str]:
-    """Start the live deployment, train on the human demonstrations through the trainer's
-    REST API, fetch the model and wait for perception to serve it; returns the model file
-    and the model perception reports serving ('' when none)."""
-    port = free_port()
-    endpoint, root = f"tcp/127.0.0.1:{port}", f"demo{port}"
-    trainer_port = free_port()
-    url = f"http://127.0.0.1:{trainer_port}"
-    compose = out / "compose.yaml"
-    compose.write_text(compose_text(endpoint, root, trainer_port, out / "trainer"))
-    st.say(f"starting the live deployment ({compose}); logs in {st.logs}")
-    model = out / "model.pt"
-    t0 = time.monotonic()
-    with Deployment(st, compose) as dep:
-        wait_http(url, 120, dep)
-        st.record("start-services", t0)
-        sets = [a for kv in (ns.set or []) for a in ("--set", kv)]
-        for k, v in preset.hyperparameters.items():
-            if not any(s.startswith(f"{k}=") for s in ns.set):
-                sets += ["--set", f"{k}={v}"]
-        st.run("train", covgs("jobs", "--url", url, "submit", "--task", "hammering",
-                              "--submission-id", f"demo-{ns.seed}-{ns.preset}", "--wait",
-                              "--dataset", *map(str, human), *sets), quiet=False)
-        job_id = _job_id(url)
-        st.run("fetch-model", covgs("jobs", "--url", url, "artifact", job_id, "--out", str(model)))
-        t1 = time.monotonic()
-        served = ""
-        while time.monotonic() - t1 < 120 and not served:
-            served = perception_model(endpoint, root)
-        st.record("perception-pickup", t1)
-        st.say(f"perception serves model {served or '(none: see logs/services.log)'}")
-        job_url = f"{url}/api/jobs/{job_id}"
-        _write_json(out / "job.json", _get_json(job_url))
-        _write_json(out / "job_metrics.json", _get_json(f"{job_url}/metrics"))
-    return model, served
-
-
-def run_trials(st: Stages, name: str, extra: list[str], preset: Preset, out: Path, seed: int,
-               trials: int) -> Path | None:
-    """``covgs eval trials`` of one method on every hammer; its JSON file, or None when a
-    baseline's run failed (the learned and oracle systems' failures end the demo)."""
-    # the learned system sees the resolution it learned from (the demonstrations')
-    w, h = DEMO_SIZE if name == "learned" else preset.trial_size
-    j = out / f"trials-{name}.json"
-    argv = covgs("eval", "trials", *extra, "--hammers", ",".join(HAMMERS_ALL),
-                 "--trials", str(trials), "--seed", str(seed + 500), "--json", str(j),
-                 f"--sim-arg=--width={w}", f"--sim-arg=--height={h}",
-                 "--max-sim-time", str(preset.max_sim_time),
-                 "--log-dir", str(st.logs / f"trials-{name}"))
-    rc = st.run(f"trials-{name}", argv, check=name in ("learned", "oracle"))
-    return j if rc == 0 else None
-
-
-def model_free_trials(st: Stages, preset: Preset, out: Path, seed: int, trials: int,
-                      baselines: bool) -> list[Path | None]:
-    """The trials that need no learned model: the oracle's, and with ``baselines`` the
-    replay's and behaviour cloning's (recording and training what they need first)."""
-    methods = [("oracle", ["--errors", "oracle"])]
-    if baselines:
-        methods += prepare_baselines(st, preset, out, seed)
-    return [run_trials(st, name, extra, preset, out, seed, trials) for name, extra in methods]
-
-
 def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
     ap = argparse.ArgumentParser(prog=prog, description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -400,26 +277,63 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
     out = Path(ns.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     st = Stages(out)
+    t_start = time.monotonic()
     trials = ns.trials or preset.trials
     try:
-        with Lanes() as lanes:
-            human = record_human(st, preset, out / "data", ns.seed)
-            # beside the training: the work that does not wait for the model
-            videos = lanes.beside(record_eval, st, preset, out / "data", ns.seed)
-            model_free = lanes.beside(model_free_trials, st, preset, out, ns.seed, trials,
-                                      not ns.skip_baselines)
-            model, served = train_and_serve(st, preset, out, ns, human)
-            robot = lanes.wait(videos)
-            sel_json = out / "selection.json"
-            selection = lanes.beside(st.run, "eval-selection", covgs(
-                "eval", "selection", "--model", str(model), "--videos", *map(str, robot),
-                "--json", str(sel_json), "--threads", "1"))
-            learned = run_trials(st, "learned", ["--errors", "perception", "--model", str(model)],
-                                 preset, out, ns.seed, trials)
-            others = lanes.wait(model_free)
-            lanes.wait(selection)
-        trial_jsons = [j for j in [learned, *others] if j is not None]
-        st.record("total", st.t0)
+        human, robot = record_all(st, preset, out / "data", ns.seed)
+        port = free_port()
+        endpoint, root = f"tcp/127.0.0.1:{port}", f"demo{port}"
+        trainer_port = free_port()
+        url = f"http://127.0.0.1:{trainer_port}"
+        compose = out / "compose.yaml"
+        compose.write_text(compose_text(endpoint, root, trainer_port, out / "trainer"))
+        st.say(f"starting the live deployment ({compose}); logs in {st.logs}")
+        model = out / "model.pt"
+        t0 = time.monotonic()
+        with Deployment(st, compose) as dep:
+            wait_http(url, 120, dep)
+            st.timing.append(("start-services", time.monotonic() - t0))
+            sets = [a for kv in (ns.set or []) for a in ("--set", kv)]
+            for k, v in preset.hyperparameters.items():
+                if not any(s.startswith(f"{k}=") for s in ns.set):
+                    sets += ["--set", f"{k}={v}"]
+            st.run("train", covgs("jobs", "--url", url, "submit", "--task", "hammering",
+                                  "--submission-id", f"demo-{ns.seed}-{ns.preset}", "--wait",
+                                  "--dataset", *map(str, human), *sets), quiet=False)
+            job_id = _job_id(url)
+            st.run("fetch-model", covgs("jobs", "--url", url, "artifact", job_id, "--out", str(model)))
+            t1 = time.monotonic()
+            served = ""
+            while time.monotonic() - t1 < 120 and not served:
+                served = perception_model(endpoint, root)
+            st.timing.append(("perception-pickup", time.monotonic() - t1))
+            st.say(f"perception serves model {served or '(none: see logs/services.log)'}")
+            job_url = f"{url}/api/jobs/{job_id}"
+            job = _get_json(job_url)
+            _write_json(out / "job.json", job)
+            _write_json(out / "job_metrics.json", _get_json(f"{job_url}/metrics"))
+        sel_json = out / "selection.json"
+        st.run("eval-selection", covgs("eval", "selection", "--model", str(model), "--videos",
+                                       *map(str, robot), "--json", str(sel_json),
+                                       "--threads", "1"))
+        trial_jsons = []
+        methods = [("learned", ["--errors", "perception", "--model", str(model)]),
+                   ("oracle", ["--errors", "oracle"])]
+        if not ns.skip_baselines:
+            methods += prepare_baselines(st, preset, out, ns.seed)
+        for name, extra in methods:
+            # the learned system sees the resolution it learned from (the demonstrations')
+            w, h = DEMO_SIZE if name == "learned" else preset.trial_size
+            j = out / f"trials-{name}.json"
+            argv = covgs("eval", "trials", *extra, "--hammers", ",".join(HAMMERS_ALL),
+                         "--trials", str(trials), "--seed", str(ns.seed + 500), "--json", str(j),
+                         f"--sim-arg=--width={w}", f"--sim-arg=--height={h}",
+                         "--max-sim-time", str(preset.max_sim_time),
+                         "--log-dir", str(st.logs / f"trials-{name}"))
+            rc = st.run(f"trials-{name}", argv, check=name in ("learned", "oracle"))
+            if rc == 0:
+                trial_jsons.append(j)
+        st.timing.append(("total", time.monotonic() - t_start))
         from covgs_shared.report import write_report
 
         report = write_report(out, selection=sel_json, trials=trial_jsons, timing=st.timing,

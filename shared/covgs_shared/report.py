@@ -112,8 +112,7 @@ def error_curves(records: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
-def write_report(out: Path, selection: Path | None, trials: list[Path],
-                 timing: list[tuple[str, float, float]],
+def write_report(out: Path, selection: Path | None, trials: list[Path], timing: list[tuple[str, float]],
                  job: Path | None = None, served_model: str = "", preset: str = "") -> Path:
     out = Path(out)
     lines = [f"# covgs run report{f' ({preset} preset)' if preset else ''}", ""]
@@ -151,9 +150,8 @@ def write_report(out: Path, selection: Path | None, trials: list[Path],
             lines += [f"| {k} | {_fmt(v)} |" for k, v in sorted(metrics.items())
                       if not isinstance(v, dict | list)]
             lines.append("")
-    # (stage, started s after the run's start, seconds): stages of the demo's two lanes overlap
-    lines += ["## Timing", "", "| stage | started at s | seconds |", "|---|---|---|"]
-    lines += [f"| {name} | {start:.1f} | {sec:.1f} |" for name, start, sec in timing]
+    lines += ["## Timing", "", "| stage | seconds |", "|---|---|"]
+    lines += [f"| {name} | {sec:.1f} |" for name, sec in timing]
     md_path = out / "report.md"
     md_path.write_text("\n".join(lines) + "\n")
     (out / "report.html").write_text(markdown_to_html("\n".join(lines), title="covgs run report"))

@@ -31,10 +31,9 @@ def test_the_report_states_the_trials_time_limit_and_the_selection_during_them(t
          "selection_right": {"point_to_point": 0.5}},
         {"method": "covgs-il+uvs:m", "hammer": "C", "cameras": "stereo", "trials": 2,
          "successes": 0, "reached": 1, "success_rate": 0.0, "details": []}]}))
-    text = write_report(tmp_path, None, [trials], [("trials", 2.0, 1.0)]).read_text()
+    text = write_report(tmp_path, None, [trials], [("trials", 1.0)]).read_text()
     assert "within 15 s of simulated time" in text
     # B's record predates the "reached" count; C's reached the nail once and left it
     assert "| covgs-il+uvs:m | stereo |  | 50% (1/2) | 0% (0/2, met 1) |  |" in text
     assert "| covgs-il+uvs:m |  | PP 50% |" in text
-    assert "| trials | 2.0 | 1.0 |" in text
     assert (tmp_path / "report.html").exists()
