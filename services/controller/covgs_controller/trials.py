@@ -149,6 +149,24 @@ def trial_budget(ns: argparse.Namespace) -> float:
     return float(ns.budget)
 
 
+def served_errors(ns: argparse.Namespace) -> str:
+    """The error stream the controller servos on: the source's, or with ``--truth-for`` the
+    oracle's, which mixes the truth into perception's errors (an ablation)."""
+    return "oracle" if getattr(ns, "truth_for", None) else ns.errors
+
+
+def truth_for_kinds(ns: argparse.Namespace) -> list[str]:
+    return [k.strip() for k in (getattr(ns, "truth_for", None) or "").split(",") if k.strip()]
+
+
+def _mixing_oracle_argv(ns: argparse.Namespace) -> list[str]:
+    """The oracle that answers perception's errors with ``--truth-for``'s blocks from the
+    truth: it keeps the learned blocks of the task's other kinds."""
+    truth = set(truth_for_kinds(ns))
+    learned = [c.kind for c in load_task("hammering").constraints if c.kind not in truth]
+    return [sys.executable, "-u", "-m", "covgs_controller.oracle", "--learned", ",".join(learned)]
+
+
 def controller_argv(ns: argparse.Namespace, hammer: str, instance: str, session: list[str]) -> list[str]:
     """The per-trial controller process; ``{hammer}`` in ``--method-arg`` is the trial's hammer."""
     m = METHODS[ns.method]
@@ -157,7 +175,7 @@ def controller_argv(ns: argparse.Namespace, hammer: str, instance: str, session:
         # the trial's time limit is the controller's budget (a --controller-arg=--budget after
         # it wins): it ends the trial at its best iterate, not wherever the limit finds the arm
         budget = trial_budget(ns)
-        return _covgs(*m.command, "--errors", ns.errors, "--instance", instance,
+        return _covgs(*m.command, "--errors", served_errors(ns), "--instance", instance,
                       *([f"--budget={budget:g}"] if budget > 0 else []),
                       *ns.controller_arg, *extra, *session)
     return _covgs(*m.command, "--instance", instance, *extra, *session)
@@ -476,7 +494,8 @@ class TrialRunner:
         self.session = open_session(args)
         error_key: str | None = None
         if self.method.needs_errors:
-            error_key = self.keys.oracle_error if ns.errors == "oracle" else self.keys.perception_error
+            error_key = (self.keys.oracle_error if served_errors(ns) == "oracle"
+                         else self.keys.perception_error)
         self.watch = Watcher(self.session, args, error_key)
         self.kick_pub = self.session.declare_publisher(self.keys.cmd_joint_velocity)
         self.joint_names: list[str] = []
@@ -556,8 +575,14 @@ class TrialRunner:
 
             if self.watch.wait(answered, 3.0):
                 return
-            self.services.check(self.ns.errors)
+            self.check_sources()
         raise RuntimeError(f"the error source answered no frame in {timeout:.0f} s")
+
+    def check_sources(self) -> None:
+        """Raises if an error source's process has exited."""
+        self.services.check(self.ns.errors)
+        if truth_for_kinds(self.ns):
+            self.services.check("oracle")
 
     def drain(self) -> bool:
         """Before a trial's controller starts: wait (up to ``--error-wait``) until the error
@@ -612,7 +637,7 @@ class TrialRunner:
                     self.kick()
                 self.services.check("controller")
                 if self.method.needs_errors:
-                    self.services.check(ns.errors)
+                    self.check_sources()
             with self.watch.cond:
                 if final is not None and final.error_seq in self.watch.truths:
                     end = self.watch.truths[final.error_seq]
@@ -686,6 +711,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--errors", choices=sorted(SOURCES), default="oracle",
                    help="the error source of --method uvs")
     p.add_argument("--model", default=None, help="perception model (with --errors perception)")
+    p.add_argument("--truth-for", default=None, metavar="KINDS",
+                   help="an ablation (with --errors perception): these constraint kinds' "
+                        "blocks come from the simulator's truth, the others from perception "
+                        "(comma-separated, e.g. line_to_line)")
     p.add_argument("--hammers", default="A,B,C,D")
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--cameras", default="stereo", help="stereo | mono | a camera YAML file")
@@ -728,6 +757,18 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
         parser.error(f"--budget-margin must be >= 0, got {ns.budget_margin:g}")
     if method.needs_errors and ns.errors == "perception" and not ns.model:
         parser.error("--errors perception needs --model M")
+    if ns.truth_for is not None:
+        if ns.method != "uvs" or ns.errors != "perception":
+            parser.error("--truth-for mixes the truth into perception's errors: it needs "
+                         "--method uvs --errors perception")
+        kinds, truth = [c.kind for c in load_task("hammering").constraints], truth_for_kinds(ns)
+        bad = [k for k in truth if k not in kinds]
+        if bad:
+            parser.error(f"--truth-for: {', '.join(bad)}: not a constraint kind of the hammering "
+                         f"task (its kinds: {', '.join(kinds)})")
+        if not truth or set(kinds) <= set(truth):
+            parser.error(f"--truth-for: some of the task's kinds ({', '.join(kinds)}), not none "
+                         "or all (all of them is --errors oracle)")
     hammers = [h.strip() for h in ns.hammers.split(",") if h.strip()]
     cameras_file = resolve_cameras(ns.cameras)
     cameras_name = Path(cameras_file).stem
@@ -772,8 +813,13 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
         if method.needs_errors:
             services.start(source.name, [*source.argv(ns), *args.to_argv()])
             runner._wait_alive(source.service, 120.0, proc=source.name)
+            if truth_for_kinds(ns):
+                services.start("oracle", [*_mixing_oracle_argv(ns), *args.to_argv()])
+                runner._wait_alive("oracle", 120.0, proc="oracle")
             runner.warm_up(ns.seed, hammers[0])
         label = method.label(ns)
+        if truth_for_kinds(ns):
+            label += f"+truth:{','.join(truth_for_kinds(ns))}"
         print(f"{prog}: {label}, cameras {cameras_name}, hammers {','.join(hammers)}, "
               f"{ns.trials} trials each; logs in {log_dir}", flush=True)
         for hi, hammer in enumerate(hammers):
@@ -805,7 +851,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
         "config": {"method": ns.method, "method_label": label,
                    "method_args": ns.method_arg,
                    "errors": ns.errors if method.needs_errors else None,
-                   "model": ns.model if method.needs_errors else None, "cameras": cameras_name,
+                   "model": ns.model if method.needs_errors else None,
+                   "truth_for": truth_for_kinds(ns), "cameras": cameras_name,
                    "cameras_file": cameras_file, "hammers": hammers, "trials": ns.trials,
                    "seed": ns.seed, "period": ns.period, "max_sim_time": ns.max_sim_time,
                    "max_angle_deg": ns.max_angle, "controller_args": ns.controller_arg,

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
 from covgs_controller.metrics import HammeringKeys, trial_errors
-from covgs_controller.oracle import oracle_error
+from covgs_controller.oracle import FramePairs, check_learned_kinds, mixed_error, oracle_error
 from covgs_controller.scaling import ErrorScaling, parse_scales
 from covgs_shared.bus import open_session
 from covgs_shared.geometry import project
@@ -174,6 +176,137 @@ def test_oracle_service_answers_truth_with_errors_and_holds_its_token(router, pr
         msg = got[0]
         assert msg.image_seq == 41 and msg.source == "oracle" and msg.task == "hammering"
         np.testing.assert_allclose(msg.error, oracle_error(load_task("hammering"), truth).error)
+    finally:
+        sub.undeclare()
+        session.close()
+
+
+def _learned_error(truth: Truth, shift: float = 9.0) -> GeometricError:
+    """A learned error of ``truth``'s frame: the truth's blocks with the first node (the tool
+    point, or one end of the tool line) moved."""
+    task = load_task("hammering")
+    blocks = []
+    for b in task.truth_blocks(truth):
+        spec = next(c for c in task.constraints if c.name == b.name)
+        px = b.pixels.copy()
+        px[0] += shift
+        blocks.append(ConstraintBlock(name=b.name, kind=b.kind, camera=b.camera,
+                                      error=spec.error(px), pixels=px, scores=np.ones(3)))
+    msg = GeometricError(task="hammering", error=GeometricError.stack(blocks), blocks=blocks,
+                         image_seq=truth.frame_id, image_stamp=truth.stamp, source="learned",
+                         model="m1")
+    msg.latency = 0.25
+    return msg
+
+
+def test_mixed_error_keeps_the_learned_kinds_blocks_and_takes_the_rest_from_the_truth():
+    task = load_task("hammering")
+    truth = make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=12)
+    learned = _learned_error(truth)
+    msg = mixed_error(task, truth, learned, ["point_to_point"])
+    oracle = task.truth_blocks(truth)
+    assert [(b.camera, b.name) for b in msg.blocks] == [(b.camera, b.name) for b in oracle]
+    for b, o, lb in zip(msg.blocks, oracle, learned.blocks, strict=True):
+        want = lb if b.kind == "point_to_point" else o
+        np.testing.assert_array_equal(b.pixels, want.pixels)
+        np.testing.assert_array_equal(b.error, want.error)
+    np.testing.assert_allclose(msg.error, GeometricError.stack(msg.blocks))
+    assert msg.source == "oracle+learned" and msg.model == "m1" and msg.image_seq == 12
+    assert msg.latency == 0.25
+    # the learned tool point is 9 px off in x and y: its error is not the truth's
+    assert not np.allclose(msg.error, oracle_error(task, truth).error)
+
+
+def test_mixed_error_refuses_another_frame_and_a_missing_block():
+    task = load_task("hammering")
+    truth = make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=12)
+    learned = _learned_error(make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=13))
+    with pytest.raises(ValueError, match="frame 13, the truth of frame 12"):
+        mixed_error(task, truth, learned, ["point_to_point"])
+    learned = _learned_error(truth)
+    learned.blocks = [b for b in learned.blocks
+                      if not (b.camera == "right" and b.kind == "line_to_line")]
+    with pytest.raises(ValueError, match="no block .* of camera 'right'"):
+        mixed_error(task, truth, learned, ["line_to_line"])
+
+
+def test_learned_kinds_must_be_some_of_the_tasks_kinds():
+    task = load_task("hammering")
+    check_learned_kinds(task, ["line_to_line"])
+    with pytest.raises(ValueError, match="point_to_lin: not a constraint kind"):
+        check_learned_kinds(task, ["point_to_lin"])
+    for kinds in ([], ["point_to_point", "line_to_line"]):
+        with pytest.raises(ValueError, match="not none or all"):
+            check_learned_kinds(task, kinds)
+
+
+def test_frame_pairs_pair_in_either_order_and_drop_the_oldest_unpaired():
+    pairs = FramePairs(keep=2)
+    t5 = make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=5)
+    assert pairs.add_truth(t5) is None
+    e5 = _learned_error(t5)
+    got = pairs.add_learned(e5)
+    assert got is not None and got[0] is t5 and got[1] is e5
+    e6 = _learned_error(make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=6))
+    assert pairs.add_learned(e6) is None
+    t6 = make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=6)
+    got = pairs.add_truth(t6)
+    assert got is not None and got[1] is e6
+    for f in (7, 8, 9):  # nobody answers these: only the newest two are held
+        assert pairs.add_truth(make_truth([0.6, 0.0, 0.2], [0.0, 0.0, -1.0], frame_id=f)) is None
+    assert pairs.dropped == 1
+    assert pairs.add_learned(_learned_error(make_truth([0.6, 0.0, 0.2], [0.0, 0.0, -1.0],
+                                                       frame_id=7))) is None
+    assert pairs.add_learned(_learned_error(make_truth([0.6, 0.0, 0.2], [0.0, 0.0, -1.0],
+                                                       frame_id=9))) is not None
+
+
+def test_oracle_refuses_a_learned_kind_the_task_has_not():
+    run = subprocess.run([sys.executable, "-m", "covgs_controller.oracle", "--learned", "lines"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "--learned: lines: not a constraint kind" in run.stderr
+
+
+def test_oracle_with_learned_kinds_answers_perceptions_errors(router, procs, watch, tmp_path):
+    args = router.args()
+    procs.start("oracle", [sys.executable, "-m", "covgs_controller.oracle", "--learned",
+                           "line_to_line", *args.to_argv()], tmp_path, env=router.env())
+    wait_until(lambda: watch.alive("oracle"), timeout=30, what=f"oracle token ({procs.log('oracle')})")
+    got: list[GeometricError] = []
+    ev = threading.Event()
+    session = open_session(args)
+    keys = args.keys()
+
+    def on(sample) -> None:
+        got.append(decode_as(GeometricError, sample.payload.to_bytes()))
+        ev.set()
+
+    sub = session.declare_subscriber(keys.oracle_error, on)
+    task = load_task("hammering")
+    try:
+        frame = 100
+        # the truth first, then the learned error (repeated until the subscriptions route)
+        def one_pair() -> bool:
+            nonlocal frame
+            frame += 1
+            truth = make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=frame)
+            session.put(keys.sim_truth, truth.encode())
+            time.sleep(0.05)
+            session.put(keys.perception_error, _learned_error(truth).encode())
+            return ev.wait(0.3)
+
+        wait_until(one_pair, timeout=15, what="a mixed error")
+        msg = got[-1]
+        truth = make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=msg.image_seq)
+        want = mixed_error(task, truth, _learned_error(truth), ["line_to_line"])
+        assert msg.source == "oracle+learned"
+        np.testing.assert_allclose(msg.error, want.error)
+        # a truth alone is not answered in this mode
+        n = len(got)
+        session.put(keys.sim_truth, make_truth([0.6, 0.0, 0.2], [0.0, 0.0, -1.0],
+                                               frame_id=5000).encode())
+        time.sleep(0.5)
+        assert len(got) == n
     finally:
         sub.undeclare()
         session.close()

@@ -182,6 +182,28 @@ def test_the_controller_gets_the_trial_time_limit_as_its_budget_unless_told_othe
     assert run.returncode == 2 and "--budget must be >= 0" in run.stderr
 
 
+def test_truth_for_servos_on_the_oracles_mix_and_refuses_what_it_cannot_mix():
+    from covgs_controller.trials import _mixing_oracle_argv, build_parser, controller_argv
+
+    ns = build_parser("t").parse_args(["--errors", "perception", "--model", "m.pt",
+                                       "--truth-for", "line_to_line"])
+    argv = controller_argv(ns, "C", "ctl-1", [])
+    assert argv[argv.index("--errors") + 1] == "oracle"  # the mix, not perception's own
+    assert _mixing_oracle_argv(ns)[-2:] == ["--learned", "point_to_point"]
+    plain = build_parser("t").parse_args(["--errors", "perception", "--model", "m.pt"])
+    assert controller_argv(plain, "C", "c", [])[controller_argv(plain, "C", "c", []).index(
+        "--errors") + 1] == "perception"
+    for flags, says in (
+            (["--truth-for", "line_to_line"], "needs --method uvs --errors perception"),
+            (["--errors", "perception", "--model", "m.pt", "--truth-for", "lines"],
+             "--truth-for: lines: not a constraint kind"),
+            (["--errors", "perception", "--model", "m.pt",
+              "--truth-for", "line_to_line,point_to_point"], "not none or all")):
+        run = subprocess.run(covgs_cmd("eval", "trials", *flags), capture_output=True, text=True,
+                             timeout=60)
+        assert run.returncode == 2 and says in run.stderr, (flags, run.stderr)
+
+
 @pytest.mark.slow
 def test_trials_with_trajectory_replay_instead_of_the_controller(tmp_path):
     """--method replay: the baseline process replaces the controller; no error source runs."""
