@@ -154,10 +154,12 @@ def test_the_judge_reads_its_names_from_the_task_file():
         HammeringKeys.from_task(TaskSpec("t", renamed.constraints[:1]))
 
 
-def test_oracle_service_answers_truth_with_errors_and_holds_its_token(router, procs, watch, tmp_path):
+def _oracle_on_the_bus(router, procs, watch, tmp_path, *flags: str):
+    """An oracle process with ``flags``, up, and a session gathering its errors.
+    -> (session, keys, the errors received, an event set on each, the subscriber)."""
     args = router.args()
-    procs.start("oracle", [sys.executable, "-m", "covgs_controller.oracle", *args.to_argv()],
-                tmp_path, env=router.env())
+    procs.start("oracle", [sys.executable, "-m", "covgs_controller.oracle", *flags,
+                           *args.to_argv()], tmp_path, env=router.env())
     wait_until(lambda: watch.alive("oracle"), timeout=30, what=f"oracle token ({procs.log('oracle')})")
     got: list[GeometricError] = []
     ev = threading.Event()
@@ -168,7 +170,11 @@ def test_oracle_service_answers_truth_with_errors_and_holds_its_token(router, pr
         got.append(decode_as(GeometricError, sample.payload.to_bytes()))
         ev.set()
 
-    sub = session.declare_subscriber(keys.oracle_error, on)
+    return session, keys, got, ev, session.declare_subscriber(keys.oracle_error, on)
+
+
+def test_oracle_service_answers_truth_with_errors_and_holds_its_token(router, procs, watch, tmp_path):
+    session, keys, got, ev, sub = _oracle_on_the_bus(router, procs, watch, tmp_path)
     try:
         truth = make_truth([0.62, 0.03, 0.2], [0.3, 0.0, -1.0], frame_id=41)
         wait_until(lambda: (session.put(keys.sim_truth, truth.encode()), ev.wait(0.2))[1], timeout=10,
@@ -268,20 +274,8 @@ def test_oracle_refuses_a_learned_kind_the_task_has_not():
 
 
 def test_oracle_with_learned_kinds_answers_perceptions_errors(router, procs, watch, tmp_path):
-    args = router.args()
-    procs.start("oracle", [sys.executable, "-m", "covgs_controller.oracle", "--learned",
-                           "line_to_line", *args.to_argv()], tmp_path, env=router.env())
-    wait_until(lambda: watch.alive("oracle"), timeout=30, what=f"oracle token ({procs.log('oracle')})")
-    got: list[GeometricError] = []
-    ev = threading.Event()
-    session = open_session(args)
-    keys = args.keys()
-
-    def on(sample) -> None:
-        got.append(decode_as(GeometricError, sample.payload.to_bytes()))
-        ev.set()
-
-    sub = session.declare_subscriber(keys.oracle_error, on)
+    session, keys, got, ev, sub = _oracle_on_the_bus(router, procs, watch, tmp_path,
+                                                     "--learned", "line_to_line")
     task = load_task("hammering")
     try:
         frame = 100
