@@ -16,6 +16,7 @@ top-L lines per role) before the graph encoder runs on the few remaining instanc
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from covgs_perception.learn import graphs
+from covgs_perception.learn import graphs, stacked
 from covgs_perception.learn.graphs import GraphStructure
 
 
@@ -555,6 +556,35 @@ def combine_parts(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.concatenate([a, b], axis=1)[keep].astype(np.int64), np.stack([ia, ib], -1)[keep]
 
 
+class _Stacks:
+    """Members' layers stacked for inference (:mod:`covgs_perception.learn.stacked`), built
+    on first use with autograd off and again when a member's parameter has changed in place
+    (an optimiser step, ``load_state_dict``) or the owner is a copy."""
+
+    def __init__(self, build: Callable[[Any], Any]) -> None:
+        self._build = build  # owner -> stacks; a module's function, so that copies pickle
+        self._params: list[torch.Tensor] = []
+        self._key: list[int] | None = None
+        self._built: Any = None
+
+    def get(self, owner: nn.Module) -> Any:
+        """The stacks of ``owner``'s members; None while autograd is on (training goes
+        through the members)."""
+        if torch.is_grad_enabled():
+            return None
+        # walking the modules for their parameters cost 0.5 ms a call: the list is kept
+        if self._key is None or not self._params or self._params[0] is not next(
+                owner.parameters()):
+            self._params, self._key = list(owner.parameters()), None
+        key = [p._version for p in self._params]
+        if key != self._key:
+            # ordinary tensors even when asked inside inference mode: the stacks outlive it
+            with torch.inference_mode(False), torch.no_grad():
+                self._built = self._build(owner)
+            self._key = key
+        return self._built
+
+
 class _MeanLineHead(nn.Module):
     """The members' line scores, averaged; h0 is the members' node inputs side by side."""
 
@@ -566,6 +596,9 @@ class _MeanLineHead(nn.Module):
     def forward(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
                 lines: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
         hs = h0.split(self.hidden, dim=-1)
+        # the members' line heads run one by one: with the members stacked they ran slower
+        # (their products are large, and moving a shared input's product to the members'
+        # layout cost more than it saved; stacked's note)
         strips = (strip_features(image, coords, lines)
                   if image is not None and any(getattr(hd, "strip", None) is not None
                                                for hd in self.heads) else None)
@@ -599,6 +632,8 @@ class EnsembleFunction(TaskFunction):
     side by side, (N, M * H).
     """
 
+    _stacks: _Stacks
+
     def __init__(self, members: list[TaskFunction]) -> None:
         nn.Module.__init__(self)
         if not members or len({m.kind for m in members}) != 1:
@@ -614,6 +649,7 @@ class EnsembleFunction(TaskFunction):
         object.__setattr__(self, "line_head", None if heads[0] is None
                            else _MeanLineHead([h for h in heads if h is not None], self.hidden))
         object.__setattr__(self, "encoder", members[0].encoder)  # for z_dim
+        object.__setattr__(self, "_stacks", _Stacks(_ensemble_stacks))
         self.register_load_state_dict_pre_hook(_drop_aliased_keys)
 
     def member_functions(self) -> list[TaskFunction]:
@@ -626,18 +662,49 @@ class EnsembleFunction(TaskFunction):
                     coords: torch.Tensor, motion: torch.Tensor | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor]:
         images = self.prepare_patches(patches)  # once for all members
-        outs = [m.node_inputs(images, bits, coords, motion) for m in self.member_functions()]
-        return (torch.cat([h for h, _ in outs], dim=-1),
-                torch.stack([s for _, s in outs]).mean(0))
+        fused = self._stacks.get(self)
+        if fused is None:
+            outs = [m.node_inputs(images, bits, coords, motion) for m in self.member_functions()]
+            return (torch.cat([h for h, _ in outs], dim=-1),
+                    torch.stack([s for _, s in outs]).mean(0))
+        cnn = []
+        for m in self.member_functions():  # the convolutions: per member (stacked's note)
+            f = m.nodes.cnn(images.patch)
+            parts = [f.mean(dim=(2, 3)), f.amax(dim=(2, 3))]
+            if m.nodes.context_cnn is not None:
+                assert images.context is not None
+                g = m.nodes.context_cnn(images.context)
+                parts += [g.mean(dim=(2, 3)), g.amax(dim=(2, 3))]
+            cnn.append(torch.cat(parts, dim=-1))
+        h0, s = fused.nodes(torch.stack(cnn), bits, coords, motion)
+        return h0.transpose(0, 1).reshape(len(coords), -1), s.mean(0)
 
     def score(self, h0: torch.Tensor, coords: torch.Tensor, cand: Candidates
               ) -> tuple[torch.Tensor, torch.Tensor]:
         if len(cand.inst) == 0:
             return h0.new_zeros(0), h0.new_zeros(0, self.encoder.z_dim)
         idx = torch.as_tensor(cand.inst)
+        fused = self._stacks.get(self)
+        if fused is not None:
+            members = len(self.members)
+            b, z = fused.graph(stacked.split_members(h0, members)[:, idx], coords[idx])
+            return b.mean(0) + cand.part, z[0]
         bs, zs = [], []
         for m, h in zip(self.member_functions(), h0.split(self.hidden, dim=-1), strict=True):
             z = m.encoder(h[idx], coords[idx])
             bs.append(m.selector(z))
             zs.append(z)
         return torch.stack(bs).mean(0) + cand.part, zs[0]
+
+
+@dataclass
+class _EnsembleStacks:
+    nodes: stacked.StackedNodeHeads
+    graph: stacked.StackedGraphEncoder
+
+
+def _ensemble_stacks(ens: EnsembleFunction) -> _EnsembleStacks:
+    members = ens.member_functions()
+    return _EnsembleStacks(
+        stacked.StackedNodeHeads([m.nodes for m in members], [m.node_head for m in members]),
+        stacked.StackedGraphEncoder([m.encoder for m in members], [m.selector for m in members]))
