@@ -93,15 +93,17 @@ def mixed_error(task: TaskSpec, truth: Truth, learned: GeometricError,
     return msg
 
 
-def check_learned_kinds(task: TaskSpec, kinds: Collection[str]) -> None:
-    """Raises ValueError unless ``kinds`` are constraint kinds of ``task``, not all of them."""
+def check_mixed_kinds(task: TaskSpec, kinds: Collection[str]) -> None:
+    """Raises ValueError unless ``kinds`` are constraint kinds of ``task``, some but not all
+    of them: either side of a mix, the learned kinds (``--learned``) or the truth's
+    (``covgs eval trials --truth-for``)."""
     have = [c.kind for c in task.constraints]
     bad = [k for k in kinds if k not in have]
     if bad:
         raise ValueError(f"{', '.join(bad)}: not a constraint kind of task {task.name!r} "
                          f"(its kinds: {', '.join(have)})")
     if not kinds or set(have) <= set(kinds):
-        raise ValueError(f"the learned kinds must be some of the task's, not none or all "
+        raise ValueError(f"the kinds must be some of the task's, not none or all "
                          f"({', '.join(have)}): that is the oracle, or perception")
 
 
@@ -147,7 +149,7 @@ class OracleService:
         self.task = load_task(task)
         self.learned_kinds = list(learned_kinds)
         if self.learned_kinds:
-            check_learned_kinds(self.task, self.learned_kinds)
+            check_mixed_kinds(self.task, self.learned_kinds)
         self.pairs = FramePairs()
         self.cameras = cameras
         self.noise_px = noise_px
@@ -216,7 +218,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m covgs_controller.
     learned = [k.strip() for k in ns.learned.split(",") if k.strip()]
     if learned:
         try:
-            check_learned_kinds(load_task(ns.task), learned)
+            check_mixed_kinds(load_task(ns.task), learned)
         except ValueError as e:
             p.error(f"--learned: {e}")
     svc = OracleService(SessionArgs.from_namespace(ns), ns.task, cams, ns.noise_px, ns.seed,

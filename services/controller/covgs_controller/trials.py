@@ -79,6 +79,7 @@ from covgs_shared.task import ConstraintSpec, load_task
 from covgs_shared.wire import WireError, decode_as
 
 from covgs_controller.metrics import TrialErrors, trial_errors
+from covgs_controller.oracle import check_mixed_kinds
 
 FINAL_PHASES = ("CONVERGED", "SETTLED", "FAULT")
 KICK_SOURCE = "trials"  # JointCommand.source of the runner's own zero commands
@@ -761,14 +762,10 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval trials") -> int:
         if ns.method != "uvs" or ns.errors != "perception":
             parser.error("--truth-for mixes the truth into perception's errors: it needs "
                          "--method uvs --errors perception")
-        kinds, truth = [c.kind for c in load_task("hammering").constraints], truth_for_kinds(ns)
-        bad = [k for k in truth if k not in kinds]
-        if bad:
-            parser.error(f"--truth-for: {', '.join(bad)}: not a constraint kind of the hammering "
-                         f"task (its kinds: {', '.join(kinds)})")
-        if not truth or set(kinds) <= set(truth):
-            parser.error(f"--truth-for: some of the task's kinds ({', '.join(kinds)}), not none "
-                         "or all (all of them is --errors oracle)")
+        try:
+            check_mixed_kinds(load_task("hammering"), truth_for_kinds(ns))
+        except ValueError as e:
+            parser.error(f"--truth-for: {e}")
     hammers = [h.strip() for h in ns.hammers.split(",") if h.strip()]
     cameras_file = resolve_cameras(ns.cameras)
     cameras_name = Path(cameras_file).stem

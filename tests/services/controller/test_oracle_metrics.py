@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 from covgs_controller.metrics import HammeringKeys, trial_errors
-from covgs_controller.oracle import FramePairs, check_learned_kinds, mixed_error, oracle_error
+from covgs_controller.oracle import FramePairs, check_mixed_kinds, mixed_error, oracle_error
 from covgs_controller.scaling import ErrorScaling, parse_scales
 from covgs_shared.bus import open_session
 from covgs_shared.geometry import project
@@ -238,12 +238,12 @@ def test_mixed_error_refuses_another_frame_and_a_missing_block():
 
 def test_learned_kinds_must_be_some_of_the_tasks_kinds():
     task = load_task("hammering")
-    check_learned_kinds(task, ["line_to_line"])
+    check_mixed_kinds(task, ["line_to_line"])
     with pytest.raises(ValueError, match="point_to_lin: not a constraint kind"):
-        check_learned_kinds(task, ["point_to_lin"])
+        check_mixed_kinds(task, ["point_to_lin"])
     for kinds in ([], ["point_to_point", "line_to_line"]):
         with pytest.raises(ValueError, match="not none or all"):
-            check_learned_kinds(task, kinds)
+            check_mixed_kinds(task, kinds)
 
 
 def test_frame_pairs_pair_in_either_order_and_drop_the_oldest_unpaired():

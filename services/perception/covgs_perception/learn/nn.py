@@ -126,9 +126,8 @@ class NodeEncoder(nn.Module):
                    else _channels_last(patches[..., 3:], self.context_pool))
         return PatchImages(_channels_last(patches[..., :3]), context, self.context_pool)
 
-    def forward(self, patches: torch.Tensor | PatchImages, bits: torch.Tensor,
-                coords: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
-        images = self.prepare(patches)
+    def cnn_features(self, images: PatchImages) -> torch.Tensor:
+        """The CNNs' maps pooled by mean and max: (N, 64), (N, 128) with ``context``."""
         f = self.cnn(images.patch)
         # mean keeps the patch's overall colour, max its strongest local structure
         parts = [f.mean(dim=(2, 3)), f.amax(dim=(2, 3))]
@@ -136,6 +135,12 @@ class NodeEncoder(nn.Module):
             assert images.context is not None
             g = self.context_cnn(images.context)
             parts += [g.mean(dim=(2, 3)), g.amax(dim=(2, 3))]
+        return torch.cat(parts, dim=-1)
+
+    def forward(self, patches: torch.Tensor | PatchImages, bits: torch.Tensor,
+                coords: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
+        images = self.prepare(patches)
+        parts = [self.cnn_features(images)]
         if self.desc is not None:
             parts.append(self.desc(bits))
         if self.use_coords:
@@ -667,16 +672,9 @@ class EnsembleFunction(TaskFunction):
             outs = [m.node_inputs(images, bits, coords, motion) for m in self.member_functions()]
             return (torch.cat([h for h, _ in outs], dim=-1),
                     torch.stack([s for _, s in outs]).mean(0))
-        cnn = []
-        for m in self.member_functions():  # the convolutions: per member (stacked's note)
-            f = m.nodes.cnn(images.patch)
-            parts = [f.mean(dim=(2, 3)), f.amax(dim=(2, 3))]
-            if m.nodes.context_cnn is not None:
-                assert images.context is not None
-                g = m.nodes.context_cnn(images.context)
-                parts += [g.mean(dim=(2, 3)), g.amax(dim=(2, 3))]
-            cnn.append(torch.cat(parts, dim=-1))
-        h0, s = fused.nodes(torch.stack(cnn), bits, coords, motion)
+        # the convolutions: per member (stacked's note)
+        cnn = torch.stack([m.nodes.cnn_features(images) for m in self.member_functions()])
+        h0, s = fused.nodes(cnn, bits, coords, motion)
         return h0.transpose(0, 1).reshape(len(coords), -1), s.mean(0)
 
     def score(self, h0: torch.Tensor, coords: torch.Tensor, cand: Candidates
