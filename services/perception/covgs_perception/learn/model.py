@@ -114,6 +114,13 @@ class ModelConfig:
     # of the same part from frame to frame, and near the goal those jumps are most of the
     # error. 0: each frame's pick as it is
     vote_smooth: float = 0.0
+    # run time, in [0, 1) (with vote and target_vote on): a tool line's voted choice is turned
+    # about its midpoint to the blend of its direction and that of the line sent the frame
+    # before, followed into this frame by the features' motion, with this share the latter's
+    # (temporal.blend_direction): a smoothing of the direction over time. Why: the wrong tool
+    # lines are mostly diagonals across the head's side, off the axis one way or the other
+    # from frame to frame, and the mode of the votes sends one of them whole. 0: off
+    vote_turn: float = 0.0
     # run time, > 0: the tool's part and the target's part of the picks are voted on each on
     # their own, the target's with this share kept per frame and its choices held where they
     # were picked (a target stands still before a fixed camera); 0: the whole instance is one
@@ -181,9 +188,9 @@ class ModelConfig:
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
-            "vote_smooth", "target_vote", "target_hold", "target_hold_arm", "self_mask",
-            "couple", "couple_radius", "stereo", "stereo_line", "stereo_top", "line_snap",
-            "line_snap_window", "line_snap_keep")
+            "vote_smooth", "vote_turn", "target_vote", "target_hold",
+            "target_hold_arm", "self_mask", "couple", "couple_radius", "stereo", "stereo_line", "stereo_top",
+            "line_snap", "line_snap_window", "line_snap_keep")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -206,8 +213,8 @@ def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
         if key in ("vote", "target_vote") and v >= 1:
             raise ValueError(f"{key} must be < 1 (the share of its votes a pick keeps), "
                              f"got {value!r}")
-        if key == "vote_smooth" and v >= 1:
-            raise ValueError(f"vote_smooth must be < 1 (the followed pixels' share), got {value!r}")
+        if key in ("vote_smooth", "vote_turn") and v >= 1:
+            raise ValueError(f"{key} must be < 1 (the followed share), got {value!r}")
         if key in ("vote_radius", "couple_radius") and v <= 0:
             raise ValueError(f"{key} must be > 0, got {value!r}")
         if key == "line_snap_window" and not 0 < v < 90:
@@ -492,8 +499,10 @@ class TaskModel:
         for key, nodes, decay, follow in parts:
             vf = self._votes.get(key)
             if vf is None:
-                vf = self._votes[key] = VoteFilter(decay, radius, follow=follow,
-                                                       smooth=self.cfg.vote_smooth)
+                tool_line = len(key) == 3 and key[2] == 0 and len(nodes) == 2
+                vf = self._votes[key] = VoteFilter(
+                    decay, radius, follow=follow, smooth=self.cfg.vote_smooth,
+                    turn=self.cfg.vote_turn if tool_line else 0.0)
             hold = False
             if flow is None:
                 self._hold_armed.discard(key)

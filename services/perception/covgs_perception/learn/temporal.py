@@ -17,7 +17,13 @@ other picks come and go:
   of the error while the flow carries the hypothesis along with the motion, so it lags
   nothing that the flow follows;
 - the output is the hypothesis with the most votes; the current one stays until another has
-  strictly more (no flipping between equals).
+  strictly more (no flipping between equals);
+- with ``turn`` > 0 (a line's filter: a hammer's tool line) the line sent is the output turned
+  about its midpoint to the blend of its own direction and the direction of the line sent the
+  frame before, followed into this frame by the flow, ``turn`` the latter's share
+  (:func:`blend_direction`): an exponential smoothing of the direction. A wrong tool line is
+  mostly a diagonal across the head's side from a corner of its face, off the axis one way or
+  the other from one stretch of frames to the next, and the mode sends each one whole.
 
 A pick made every frame holds ``1 / (1 - decay)`` votes in the steady state: with ``decay``
 0.8, a new choice takes over from such a one after it has been picked three or four frames
@@ -51,7 +57,7 @@ class VoteFilter:
     """
 
     def __init__(self, decay: float, radius: float, max_hypotheses: int = 8,
-                 follow: bool = True, smooth: float = 0.0) -> None:
+                 follow: bool = True, smooth: float = 0.0, turn: float = 0.0) -> None:
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"decay must be in [0, 1), got {decay}")
         if not 0.0 <= smooth < 1.0:
@@ -63,12 +69,17 @@ class VoteFilter:
         self.max_hypotheses = int(max_hypotheses)
         self.follow = follow  # False: the choices stand still between frames (a fixed target)
         self.smooth = float(smooth)  # the followed pixels' share in a matched hypothesis's new ones
+        if not 0.0 <= turn < 1.0:
+            raise ValueError(f"turn must be in [0, 1), got {turn}")
+        self.turn = float(turn)  # a line's output: the kept share of its followed direction
+        self._turned: np.ndarray | None = None  # the line sent last (turn > 0), followed
         self.hypotheses: list[Hypothesis] = []
         self._current: Hypothesis | None = None
 
     def reset(self) -> None:
         self.hypotheses = []
         self._current = None
+        self._turned = None
 
     @property
     def current(self) -> np.ndarray | None:
@@ -108,9 +119,17 @@ class VoteFilter:
         if self._current is None or not any(h is self._current for h in self.hypotheses) \
                 or best.votes > self._current.votes:
             self._current = best
-        return self._current.xy.copy()
+        out = self._current.xy.copy()
+        if self.turn > 0 and out.shape == (2, 2):
+            if self._turned is not None:
+                out = blend_direction(out, self._turned, self.turn)
+            self._turned = out.copy()
+        return out
 
     def _follow(self, flow: Flow) -> None:
+        if self._turned is not None:  # the sent line moves with the image as the choices do
+            turned = np.asarray(flow(self._turned), np.float64)
+            self._turned = turned if np.isfinite(turned).all() else None
         k = self.hypotheses[0].xy.shape[0]
         moved = np.asarray(flow(np.concatenate([h.xy for h in self.hypotheses])), np.float64)
         kept = []
@@ -128,6 +147,55 @@ class VoteFilter:
             if d <= best_d:
                 best, best_d = h, d
         return best
+
+
+def _doubled(d: np.ndarray) -> np.ndarray:
+    """(cos 2t, sin 2t) of a direction d (2,) without trigonometry; zero for a null one."""
+    n2 = float(d @ d)
+    if n2 < 1e-12:
+        return np.zeros(2)
+    return np.array([d[0] * d[0] - d[1] * d[1], 2.0 * d[0] * d[1]]) / n2
+
+
+def _turned_to(xy: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``xy`` (2, 2) turned about its midpoint to the direction whose doubled angle is along
+    ``m`` (2,), length and sense kept; unchanged for a null ``m`` or a line under a pixel."""
+    d = xy[1] - xy[0]
+    half = 0.5 * float(np.linalg.norm(d))
+    if half < 0.5 or float(m @ m) < 1e-18:
+        return xy.copy()
+    t = 0.5 * np.arctan2(m[1], m[0])
+    u = np.array([np.cos(t), np.sin(t)])
+    if float(u @ d) < 0:
+        u = -u
+    mid = 0.5 * (xy[0] + xy[1])
+    return np.stack([mid - half * u, mid + half * u])
+
+
+def blend_direction(xy: np.ndarray, before: np.ndarray, keep: float) -> np.ndarray:
+    """The line ``xy`` (2, 2) turned about its midpoint to the blend of its direction and
+    the direction of ``before`` (2, 2), with ``keep`` the share of the latter, its length and
+    sense kept.
+
+    .. math::
+        \\bar\\theta = \\tfrac12 \\operatorname{atan2}\\big(k \\sin 2\\theta_b + (1 - k) \\sin
+        2\\theta_x,\\; k \\cos 2\\theta_b + (1 - k) \\cos 2\\theta_x\\big)
+
+    Doubled angles make the blend independent of the order a line's points are listed in.
+    Unchanged when either line is shorter than a pixel or the two are perpendicular with
+    ``keep`` one half (no mean direction).
+
+    Shapes: xy, before (2, 2) -> (2, 2).
+    """
+    xy = np.asarray(xy, np.float64)
+    before = np.asarray(before, np.float64)
+    if xy.shape != (2, 2) or before.shape != (2, 2):
+        raise ValueError(f"blend_direction needs two lines (2, 2), got {xy.shape}, "
+                         f"{before.shape}")
+    db = before[1] - before[0]
+    if float(db @ db) < 1.0:
+        return xy.copy()
+    return _turned_to(xy, keep * _doubled(db) + (1.0 - keep) * _doubled(xy[1] - xy[0]))
 
 
 def feature_flow(xy: np.ndarray, xy_before: np.ndarray, radius: float) -> Flow:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -286,6 +287,8 @@ def test_run_time_settings_change_the_pruning_and_name_a_bad_field() -> None:
         m.set_run_time(vote_smooth="1")
     m.set_run_time(vote_smooth="0.8")
     assert m.cfg.vote_smooth == 0.8
+    with pytest.raises(ValueError, match="vote_turn must be < 1"):
+        m.set_run_time(vote_turn="1")
     assert m.sizes.nodes == ModelConfig().run_nodes  # a refused change changes nothing
 
 
@@ -321,6 +324,46 @@ def test_the_target_hold_keeps_the_targets_choice_while_the_tool_is_near_it() ->
     assert np.array_equal(targets(40.0, near, arm=2.0, before=near)[-1], elsewhere)
     # unarmed, it does
     assert all(np.array_equal(t, nail) for t in targets(40.0, near, before=near))
+
+
+def test_the_tool_lines_direction_is_smoothed_over_time_and_nothing_else() -> None:
+    """``vote_turn``: the line-to-line tool part's filter turns its line (a line picked along
+    the axis or as either diagonal, at random), the other parts' do not."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(3)
+    mid, half = np.array([200.0, 200.0]), 30.0
+    nail = np.array([[300.0, 100.0], [300.0, 200.0]])
+    angles = np.radians(rng.choice([-18.0, 0.0, 18.0], 150))
+    lines = [np.stack([mid - half * u, mid + half * u])
+             for u in np.stack([np.cos(angles), np.sin(angles)], axis=1)]
+    xy = np.concatenate(lines + [nail])  # features at every pick's points, standing still
+    feats = SimpleNamespace(size=(640, 480), xy=xy, xy_before=xy)
+    groups = ((0, 1), (2, 3))
+
+    def sent(turn: float) -> tuple[list[float], Any]:
+        m = _model(False, stick=0.0)
+        m.set_run_time(vote=0.8, target_vote=0.95, target_hold=0.0, vote_turn=turn)
+        ll = next(i for i, c in enumerate(m.task.constraints) if c.kind == "line_to_line")
+        off = []
+        pp = next(i for i, c in enumerate(m.task.constraints) if c.kind == "point_to_point")
+        for line in lines:
+            m._voted(feats, "cam0", pp, np.stack([line[0], nail[1]]), ((0,), (1,)))
+            out = m._voted(feats, "cam0", ll, np.concatenate([line, nail]), groups)
+            np.testing.assert_array_equal(out[2:], nail)  # the target's line as picked
+            d = out[1] - out[0]
+            off.append(abs(float(np.degrees(np.arctan2(d[1], d[0])))))
+        return off[20:], m
+
+    plain, _ = sent(0.0)
+    assert np.mean(np.array(plain) > 10.0) > 0.4
+    off, m = sent(0.9)
+    assert np.mean(np.array(off) > 10.0) < 0.2
+    assert np.median(off) < 5.0
+    kinds = [c.kind for c in m.task.constraints]
+    assert len(m._votes) == 2 * len(kinds)  # a tool filter and a target filter each
+    for (_, ci, part), vf in m._votes.items():  # only the line-to-line tool line's turns
+        assert vf.turn == (0.9 if (kinds[ci], part) == ("line_to_line", 0) else 0.0)
 
 
 def test_the_coupling_scores_down_tool_lines_that_miss_the_tool_point() -> None:

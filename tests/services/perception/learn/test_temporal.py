@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from covgs_perception.learn.temporal import VoteFilter, feature_flow
+from covgs_perception.learn.temporal import VoteFilter, blend_direction, feature_flow
 
 A = np.array([[100.0, 100.0], [300.0, 200.0]])  # a PP choice: tool pixel, target pixel
 B = np.array([[150.0, 120.0], [300.0, 200.0]])  # another tool feature, the same target
@@ -126,6 +126,76 @@ def test_bad_settings_are_refused() -> None:
         VoteFilter(decay=0.8, radius=0.0)
     with pytest.raises(ValueError, match="smooth"):
         VoteFilter(decay=0.8, radius=8.0, smooth=1.0)
+    with pytest.raises(ValueError, match="turn"):
+        VoteFilter(decay=0.8, radius=8.0, turn=1.0)
+    with pytest.raises(ValueError, match="two lines"):
+        blend_direction(A, A[:1], 0.5)
+
+
+def _angle_deg(line: np.ndarray) -> float:
+    d = line[1] - line[0]
+    return float(np.degrees(np.arctan2(d[1], d[0])))
+
+
+def test_blend_direction_turns_about_the_midpoint_and_ignores_the_listing_order() -> None:
+    x = np.array([[0.0, 0.0], [10.0, 0.0]])  # 0 degrees, length 10
+    up = np.array([[50.0, 50.0], [50.0, 70.0]])  # 90 degrees, elsewhere, another length
+    diag = np.array([[0.0, 0.0], [5.0, 5.0]])  # 45 degrees
+    half = blend_direction(x, diag, 0.5)
+    assert _angle_deg(half) == pytest.approx(22.5)
+    np.testing.assert_allclose(half.mean(axis=0), [5.0, 0.0])  # the midpoint stays
+    assert np.linalg.norm(half[1] - half[0]) == pytest.approx(10.0)  # so does the length
+    # the blend of a line with its own direction listed the other way round is itself
+    np.testing.assert_allclose(blend_direction(x, diag[::-1], 0.5), half)
+    np.testing.assert_allclose(blend_direction(x, x[::-1] + 3.0, 0.7), x)
+    # x's sense kept: listed the other way round, the turned line is too
+    np.testing.assert_allclose(blend_direction(x[::-1], diag, 0.5), half[::-1])
+    # keep 0: x as it is; perpendicular at one half: no mean direction, x as it is
+    np.testing.assert_allclose(blend_direction(x, diag, 0.0), x)
+    np.testing.assert_allclose(blend_direction(x, up, 0.5), x)
+    assert abs(_angle_deg(blend_direction(x, up, 0.9))) == pytest.approx(90.0, abs=1e-6)
+
+
+def test_a_turning_filter_averages_a_line_that_flips_about_the_axis() -> None:
+    """A tool line picked along the head (0 deg) or as one of its side's two diagonals
+    (+-18 deg) at random, the head standing still: each frame's own line is off by 18 degrees
+    in two thirds of the frames; the turned output stays near the axis."""
+    rng = np.random.default_rng(2)
+    mid, half = np.array([200.0, 200.0]), 30.0
+    plain, turned = VoteFilter(0.8, 8.0), VoteFilter(0.8, 8.0, turn=0.9)
+    offs: dict[str, list[float]] = {"plain": [], "turned": []}
+    for _ in range(200):
+        a = np.radians(rng.choice([-18.0, 0.0, 18.0]))
+        u = np.array([np.cos(a), np.sin(a)])
+        pick = np.stack([mid - half * u, mid + half * u])
+        offs["plain"].append(abs(_angle_deg(plain.update(pick, still))))
+        offs["turned"].append(abs(_angle_deg(turned.update(pick, still))))
+    # the vote's mode sends a diagonal whole for frames on end; the blend leans to the axis
+    assert np.mean(np.array(offs["plain"][20:]) > 10.0) > 0.4
+    assert np.mean(np.array(offs["turned"][20:]) > 10.0) < 0.2
+    assert np.median(offs["turned"][20:]) < 5.0
+
+
+def test_a_turning_filter_follows_a_rotating_line_by_the_flow() -> None:
+    """The line sent before moves with the image: a line turning 2 degrees a frame about its
+    midpoint, always picked right, is sent right (no lag behind the turn the flow carries);
+    without a flow the output starts afresh."""
+    mid, half = np.array([200.0, 200.0]), 40.0
+    step = np.radians(2.0)
+    c, s = np.cos(step), np.sin(step)
+    R = np.array([[c, -s], [s, c]])
+
+    def turn(points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points, np.float64) - mid) @ R.T + mid
+
+    vf = VoteFilter(0.8, 12.0, turn=0.9)
+    for t in range(30):
+        a = t * step
+        u = np.array([np.cos(a), np.sin(a)])
+        pick = np.stack([mid - half * u, mid + half * u])
+        assert _angle_deg(vf.update(pick, turn)) == pytest.approx(np.degrees(a), abs=1e-6)
+    other = np.array([[0.0, 0.0], [0.0, 30.0]])
+    np.testing.assert_array_equal(vf.update(other, None), other)
 
 
 def test_feature_flow_moves_a_point_with_the_features_around_it() -> None:
