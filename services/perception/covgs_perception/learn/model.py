@@ -188,8 +188,8 @@ class ModelConfig:
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
-            "vote_smooth", "vote_turn", "target_vote", "target_hold",
-            "target_hold_arm", "self_mask", "couple", "couple_radius", "stereo", "stereo_line", "stereo_top",
+            "vote_smooth", "vote_turn", "target_vote", "target_hold", "target_hold_arm",
+            "self_mask", "couple", "couple_radius", "stereo", "stereo_line", "stereo_top",
             "line_snap", "line_snap_window", "line_snap_keep")
 
 

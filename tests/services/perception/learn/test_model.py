@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -341,12 +340,12 @@ def test_the_tool_lines_direction_is_smoothed_over_time_and_nothing_else() -> No
     feats = SimpleNamespace(size=(640, 480), xy=xy, xy_before=xy)
     groups = ((0, 1), (2, 3))
 
-    def sent(turn: float) -> tuple[list[float], Any]:
+    def sent(turn: float) -> tuple[list[float], TaskModel]:
         m = _model(False, stick=0.0)
         m.set_run_time(vote=0.8, target_vote=0.95, target_hold=0.0, vote_turn=turn)
-        ll = next(i for i, c in enumerate(m.task.constraints) if c.kind == "line_to_line")
+        kinds = [c.kind for c in m.task.constraints]
+        pp, ll = kinds.index("point_to_point"), kinds.index("line_to_line")
         off = []
-        pp = next(i for i, c in enumerate(m.task.constraints) if c.kind == "point_to_point")
         for line in lines:
             m._voted(feats, "cam0", pp, np.stack([line[0], nail[1]]), ((0,), (1,)))
             out = m._voted(feats, "cam0", ll, np.concatenate([line, nail]), groups)
