@@ -113,7 +113,9 @@ class VoteFilter:
         self.hypotheses.sort(key=lambda h: -h.votes)
         del self.hypotheses[self.max_hypotheses:]
         if not self.hypotheses:
+            # nothing sent this frame, so the next line has no previous one to turn towards
             self._current = None
+            self._turned = None
             return None
         best = self.hypotheses[0]
         if self._current is None or not any(h is self._current for h in self.hypotheses) \

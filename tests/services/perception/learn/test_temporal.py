@@ -198,6 +198,19 @@ def test_a_turning_filter_follows_a_rotating_line_by_the_flow() -> None:
     np.testing.assert_array_equal(vf.update(other, None), other)
 
 
+def test_a_turning_filter_that_sent_nothing_sends_its_next_line_as_picked() -> None:
+    """Once the picks stop long enough for every choice to fade, no line was sent; the next
+    line, at another angle, is not turned towards one sent many frames before."""
+    vf = VoteFilter(0.8, 8.0, turn=0.9)
+    flat = np.array([[100.0, 200.0], [160.0, 200.0]])
+    for _ in range(10):
+        vf.update(flat, still)
+    outs = [vf.update(None, still) for _ in range(40)]
+    assert outs[0] is not None and outs[-1] is None
+    upright = np.array([[300.0, 100.0], [300.0, 160.0]])
+    np.testing.assert_array_equal(vf.update(upright, still), upright)
+
+
 def test_feature_flow_moves_a_point_with_the_features_around_it() -> None:
     before = np.array([[10.0, 10.0], [14.0, 10.0], [12.0, 13.0], [200.0, 200.0], [50.0, 50.0]])
     shift = np.array([[3.0, 1.0], [3.0, 1.0], [4.0, 1.0], [-20.0, 0.0], [0.0, 0.0]])
