@@ -119,8 +119,9 @@ class ModelConfig:
     # before, followed into this frame by the features' motion, with this share the latter's
     # (temporal.blend_direction): a smoothing of the direction over time. Why: the wrong tool
     # lines are mostly diagonals across the head's side, off the axis one way or the other
-    # from frame to frame, and the mode of the votes sends one of them whole. 0: off
-    vote_turn: float = 0.0
+    # from frame to frame, and the mode of the votes sends one of them whole. On since
+    # session 34 (Table III's grasps on one model: 5 -> 10 of 40; perception README). 0: off
+    vote_turn: float = 0.8
     # run time, > 0: the tool's part and the target's part of the picks are voted on each on
     # their own, the target's with this share kept per frame and its choices held where they
     # were picked (a target stands still before a fixed camera); 0: the whole instance is one

@@ -134,8 +134,11 @@ def test_the_target_vote_votes_each_part_on_its_own_and_holds_the_target_still()
         assert (tool.decay, tool.follow) == (0.8, True)
         assert (target.decay, target.follow) == (0.9, False)
         assert ("cam0", ci) not in m._votes
-        # what the block carries is each part's current choice
-        np.testing.assert_array_equal(got[ci][tool_nodes], tool._current.xy)
+        # what the block carries is each part's current choice (a tool line's turned, with
+        # the default vote_turn)
+        assert tool.turn == (m.cfg.vote_turn if len(tool_nodes) == 2 else 0.0)
+        sent = tool._turned if tool.turn else tool._current.xy
+        np.testing.assert_array_equal(got[ci][tool_nodes], sent)
         np.testing.assert_array_equal(got[ci][target_nodes], target._current.xy)
     with pytest.raises(ValueError, match="target_vote must be < 1"):
         m.set_run_time(target_vote=1)
