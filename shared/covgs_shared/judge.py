@@ -23,8 +23,8 @@ from covgs_shared.task import ConstraintSpec
 MARGIN_PX = 4.0
 ANGLE_DEG = 10.0
 
-__all__ = ["ANGLE_DEG", "MARGIN_PX", "correct", "correct_parts", "in_tube", "line_ok", "point_ok",
-           "truth_px"]
+__all__ = ["ANGLE_DEG", "MARGIN_PX", "correct", "correct_parts", "in_tube", "line_ok",
+           "part_angles_deg", "point_ok", "truth_px"]
 
 
 def truth_px(truth: Truth, cam: str, name: str) -> np.ndarray:
@@ -73,6 +73,28 @@ def correct_parts(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: s
                 line_ok(px[1], px[2], truth, cam, K, spec.target))
     return (line_ok(px[0], px[1], truth, cam, K, spec.tool),
             line_ok(px[2], px[3], truth, cam, K, spec.target))
+
+
+def part_angles_deg(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str
+                    ) -> tuple[float | None, float | None]:
+    """The image angle in degrees, in [0, 90], of the tool's and of the target's line part of
+    one instance's pixels (k, 2) to the projection of its truth axis; None for a point part,
+    NaN for non-finite pixels. Beside the pass/fail of :func:`correct_parts` it tells a line
+    that is a few degrees off, which the 10-degree test passes, from one on the axis."""
+    px = np.asarray(pixels, np.float64)
+
+    def angle(ya: np.ndarray, yb: np.ndarray, name: str) -> float:
+        if not (np.isfinite(ya).all() and np.isfinite(yb).all()):
+            return float("nan")
+        a = truth_px(truth, cam, f"{name}.from")
+        b = truth_px(truth, cam, f"{name}.to")
+        return float(geometry.line_angle_deg(ya, yb, a[:2], b[:2]))
+
+    if spec.kind == "point_to_point":
+        return None, None
+    if spec.kind == "point_to_line":
+        return None, angle(px[1], px[2], spec.target)
+    return angle(px[0], px[1], spec.tool), angle(px[2], px[3], spec.target)
 
 
 def correct(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str, K: np.ndarray

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from covgs_shared import judge
 from covgs_shared.messages import Truth
 from covgs_shared.task import load_task
@@ -49,6 +50,19 @@ def test_the_parts_are_judged_each_on_its_own() -> None:
     target_off[3] = [130, 150]  # the target line leaves the nail's tube
     assert judge.correct_parts(ll, target_off, t, "c", K) == (True, False)
     assert judge.correct_parts(ll, np.full((4, 2), np.nan), t, "c", K) == (False, False)
+
+
+def test_the_line_parts_angles_to_their_axes() -> None:
+    pp, ll = load_task("hammering").constraints
+    t = _truth()
+    tilted = np.array([[99, 98], [106, 60], [99, 120], [101, 150]])
+    tool, target = judge.part_angles_deg(ll, tilted, t, "c")
+    # the head axis is vertical: atan(7 / 38); the nail's line atan(2 / 30)
+    assert tool == pytest.approx(np.degrees(np.arctan2(7, 38)))
+    assert target == pytest.approx(np.degrees(np.arctan2(2, 30)))
+    assert judge.part_angles_deg(pp, np.array([[109, 100], [100, 112]]), t, "c") == (None, None)
+    tool, target = judge.part_angles_deg(ll, np.full((4, 2), np.nan), t, "c")
+    assert np.isnan(tool) and np.isnan(target)
 
 
 def test_in_tube_is_the_segment_plus_radius_and_margin() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 
 import numpy as np
@@ -56,6 +57,9 @@ def test_trials_with_the_oracle_report_success_per_hammer(tmp_path):
     assert len(judged) >= d["steps"] - 2 and all(pp["right"][i] == 1.0 for i in judged)
     assert pp["error"][judged[0]] > 20.0 > 2.0 > pp["error"][judged[-1]]  # pixels, both cameras
     assert all(pp["score"][i] == 1.0 for i in judged)  # the oracle is sure
+    assert "tool_angle_deg" not in pp  # points have no direction
+    ll_deg = [v for v in series["line_to_line"]["tool_angle_deg"] if v is not None]
+    assert len(ll_deg) >= d["steps"] - 2 and max(ll_deg) < 1e-3  # the truth's own lines
     assert "selection right: LL 100% PP 100%" in run.stdout
     # the judge's errors per step: from the grasp's distance down to the final one
     dist = d["truth_series"]["distance_mm"]
@@ -74,11 +78,29 @@ def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
     w = Watcher.__new__(Watcher)  # the judging part only: no session
     w.specs = {c.name: c for c in task.constraints}
     w.Ks, w.parts, w.sizes, w._unjudged, w.truths = {"left": K, "right": K}, {}, {}, {}, {}
+    w.angles = {}
     truth = make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0])
     truth.radii.update({"nail.top": 0.003, "hammer.head_axis": 0.015, "nail.axis": 0.003})
     right = oracle_error(task, truth)
     w._judge(right, truth)
     assert w.right[truth.frame_id] == {"point_to_point": True, "line_to_line": True}
+    # the truth's lines lie on their axes; a point part has no angle
+    tool_deg, target_deg = w.angles[truth.frame_id]["line_to_line"]
+    assert tool_deg == pytest.approx(0.0, abs=1e-6) and target_deg == pytest.approx(0.0, abs=1e-6)
+    assert all(math.isnan(v) for v in w.angles[truth.frame_id]["point_to_point"])
+    turned = oracle_error(task, truth)
+    ll_right = next(i for i, b in enumerate(turned.blocks)
+                    if b.kind == "line_to_line" and b.camera == "right")
+    px = turned.blocks[ll_right].pixels.copy()
+    mid, half = 0.5 * (px[0] + px[1]), 0.5 * (px[1] - px[0])
+    c, s = math.cos(math.radians(7.0)), math.sin(math.radians(7.0))
+    half = np.array([c * half[0] - s * half[1], s * half[0] + c * half[1]])
+    px[0], px[1] = mid - half, mid + half  # the right view's tool line turned 7 degrees
+    turned.blocks[ll_right].pixels = px
+    w._judge(turned, truth)
+    tool_deg, target_deg = w.angles[truth.frame_id]["line_to_line"]
+    assert tool_deg == pytest.approx(7.0) and target_deg == pytest.approx(0.0, abs=1e-6)
+    assert w.right[truth.frame_id]["line_to_line"]  # within the 10-degree test still
     wrong = oracle_error(task, truth)
     wrong.blocks[2].pixels = wrong.blocks[2].pixels + 60.0  # the right camera's PP, elsewhere
     w._judge(wrong, truth)
@@ -103,7 +125,11 @@ def test_selection_series_lines_the_judged_frames_up_by_step():
     sizes = {10: {"point_to_point": (30.0, 0.9)},
              12: {"point_to_point": (5.0, 0.4), "line_to_line": (0.1, float("nan"))}}
     parts = {10: {"point_to_point": (True, True)}, 12: {"point_to_point": (True, False)}}
-    s = selection_series(right, sizes, f0=10, last=13, parts=parts)
+    angles = {10: {"point_to_point": (math.nan, math.nan)},
+              12: {"point_to_point": (math.nan, math.nan), "line_to_line": (6.5, math.nan)}}
+    s = selection_series(right, sizes, f0=10, last=13, parts=parts, angles=angles)
+    assert s["line_to_line"].pop("tool_angle_deg") == [None, None, 6.5, None]
+    assert "target_angle_deg" not in s["line_to_line"]  # never seen in every view
     assert s["point_to_point"].pop("tool_right") == [1.0, None, 1.0, None]
     assert s["point_to_point"].pop("target_right") == [1.0, None, 0.0, None]
     assert s["line_to_line"].pop("tool_right") == [None] * 4  # judged, but without parts
