@@ -18,6 +18,14 @@ the segment stands as it is (a right line is already along an edge, and the vote
 bins would only add noise); otherwise it turns about its midpoint to ``theta*``, keeping its
 length. Only the direction enters a line-to-line error, and the place stays the scorer's.
 
+A short, thin object's line (the nail: 26 px long, its shaft 3 px wide) needs a finer
+estimate than a 1-degree histogram of a staircase's few edge pixels gives: there
+:func:`mean_edge_direction` takes the magnitude-weighted mean of the orientations in the
+window, in doubled angles (an orientation and its opposite are one)::
+
+    theta* = 1/2 atan2( sum_p w_p sin 2 theta_p, sum_p w_p cos 2 theta_p ),
+    w_p = |grad I(p)| [|theta_p| <= W]
+
 Conventions: pixels (u, v) with v down, as the images; a band is ``band_px`` to either side
 of the segment and reaches ``ext`` of its length beyond each end.
 """
@@ -42,6 +50,45 @@ def edge_direction(gray: np.ndarray, a: np.ndarray, b: np.ndarray, band_px: floa
 
     Shapes: gray (H, W) uint8 or float; a, b (2,) pixels -> a float or None.
     """
+    band = _band_orientations(gray, a, b, band_px, window_deg, ext)
+    if band is None:
+        return None
+    rel, mag = band
+    bins = np.arange(-window_deg, window_deg + 1e-9, _BIN_DEG)
+    hist, _ = np.histogram(rel, bins=bins, weights=mag)
+    hist = np.convolve(hist, _KERNEL, mode="same")
+    k = int(np.argmax(hist))
+    # the peak between bins: the parabola through it and its neighbours
+    frac = 0.0
+    if 0 < k < len(hist) - 1:
+        lo, mid, hi = hist[k - 1], hist[k], hist[k + 1]
+        den = lo - 2.0 * mid + hi
+        frac = float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5)) if den < 0 else 0.0
+    return float(bins[k] + (0.5 + frac) * _BIN_DEG)
+
+
+def mean_edge_direction(gray: np.ndarray, a: np.ndarray, b: np.ndarray, band_px: float,
+                        window_deg: float, ext: float = 0.3) -> float | None:
+    """The magnitude-weighted mean edge orientation (doubled angles) around the segment
+    ``a -> b`` within ``window_deg`` of its own, in degrees from its direction (positive:
+    turning from +u towards +v); None when the band holds no edge. Unlike the histogram's
+    peak of :func:`edge_direction` it is not held to 1-degree bins, which a thin line's few
+    staircase pixels fill unevenly.
+
+    Shapes: gray (H, W) uint8 or float; a, b (2,) pixels -> a float or None.
+    """
+    band = _band_orientations(gray, a, b, band_px, window_deg, ext)
+    if band is None:
+        return None
+    rel, mag = np.radians(band[0]), band[1]
+    return float(0.5 * np.degrees(np.arctan2(np.sum(mag * np.sin(2.0 * rel)),
+                                             np.sum(mag * np.cos(2.0 * rel)))))
+
+
+def _band_orientations(gray: np.ndarray, a: np.ndarray, b: np.ndarray, band_px: float,
+                       window_deg: float, ext: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The edge orientations (degrees from the segment's direction, in [-window, window]) and
+    gradient magnitudes of the band around ``a -> b``; None when it holds no edge there."""
     if gray.ndim != 2:
         raise ValueError(f"gray must be (H, W), got {gray.shape}")
     if band_px <= 0 or not 0 < window_deg < 90:
@@ -79,33 +126,23 @@ def edge_direction(gray: np.ndarray, a: np.ndarray, b: np.ndarray, band_px: floa
         return None
     edge = np.degrees(np.arctan2(ey, ex)) + 90.0  # an edge runs across its gradient
     rel = (edge - np.degrees(np.arctan2(u[1], u[0])) + 90.0) % 180.0 - 90.0
-    keep = np.abs(rel) <= window_deg
+    keep = (np.abs(rel) <= window_deg) & (mag > 1e-6)
     if not keep.any():
         return None
-    bins = np.arange(-window_deg, window_deg + 1e-9, _BIN_DEG)
-    hist, _ = np.histogram(rel[keep], bins=bins, weights=mag[keep])
-    hist = np.convolve(hist, _KERNEL, mode="same")
-    k = int(np.argmax(hist))
-    # the peak between bins: the parabola through it and its neighbours
-    frac = 0.0
-    if 0 < k < len(hist) - 1:
-        lo, mid, hi = hist[k - 1], hist[k], hist[k + 1]
-        den = lo - 2.0 * mid + hi
-        frac = float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5)) if den < 0 else 0.0
-    return float(bins[k] + (0.5 + frac) * _BIN_DEG)
+    return rel[keep], mag[keep]
 
 
 def snap_line(gray: np.ndarray, a: np.ndarray, b: np.ndarray, band_px: float,
-              window_deg: float, keep_deg: float, ext: float = 0.3
+              window_deg: float, keep_deg: float, ext: float = 0.3, mean: bool = False
               ) -> tuple[np.ndarray, np.ndarray]:
-    """The segment ``a -> b`` turned about its midpoint to :func:`edge_direction`, or as it
-    is when that lies within ``keep_deg`` of its own direction (or there is none). Its
-    length and midpoint are kept.
+    """The segment ``a -> b`` turned about its midpoint to :func:`edge_direction` (``mean``:
+    :func:`mean_edge_direction`), or as it is when that lies within ``keep_deg`` of its own
+    direction (or there is none). Its length and midpoint are kept.
 
     Shapes: gray (H, W); a, b (2,) pixels -> a', b' (2,) float64.
     """
     a, b = np.asarray(a, np.float64).reshape(2), np.asarray(b, np.float64).reshape(2)
-    turn = edge_direction(gray, a, b, band_px, window_deg, ext)
+    turn = (mean_edge_direction if mean else edge_direction)(gray, a, b, band_px, window_deg, ext)
     if turn is None or abs(turn) <= keep_deg:
         return a, b
     mid, half = 0.5 * (a + b), 0.5 * (b - a)

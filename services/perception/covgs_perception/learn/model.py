@@ -184,6 +184,18 @@ class ModelConfig:
     line_snap: float = 0.0
     line_snap_window: float = 45.0
     line_snap_keep: float = 5.0
+    # run time, >= 0: the chosen line-to-line target line turned about its midpoint to the
+    # mean orientation of the image's edges within this many px (640 x 480 view) of it and
+    # within target_snap_window degrees of its own (learn.edges.mean_edge_direction). Why:
+    # the nail is short in the image (26 px) and its line's keypoints are ORB corners of its
+    # head's rim and its shaft's side, so the line sent leans 4-6 degrees off the nail's axis
+    # in a view, held for a whole trial, and the controller makes the head parallel to it
+    # (session 35: near the nail B's tool line was 1-2 degrees off in the worse view, the
+    # target's 6, the head 6-10 degrees off in 3D). The mean, not session 28's histogram peak:
+    # a thin shaft's staircase fills 1-degree bins unevenly. Worked out once per target
+    # choice, in the image it was first sent in: the hammer may lie over the nail later. 0: off
+    target_snap: float = 0.0
+    target_snap_window: float = 20.0
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
@@ -191,7 +203,8 @@ RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_in
             "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
             "vote_smooth", "vote_turn", "target_vote", "target_hold", "target_hold_arm",
             "self_mask", "couple", "couple_radius", "stereo", "stereo_line", "stereo_top",
-            "line_snap", "line_snap_window", "line_snap_keep")
+            "line_snap", "line_snap_window", "line_snap_keep", "target_snap",
+            "target_snap_window")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -218,8 +231,8 @@ def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
             raise ValueError(f"{key} must be < 1 (the followed share), got {value!r}")
         if key in ("vote_radius", "couple_radius") and v <= 0:
             raise ValueError(f"{key} must be > 0, got {value!r}")
-        if key == "line_snap_window" and not 0 < v < 90:
-            raise ValueError(f"line_snap_window must be in (0, 90) degrees, got {value!r}")
+        if key in ("line_snap_window", "target_snap_window") and not 0 < v < 90:
+            raise ValueError(f"{key} must be in (0, 90) degrees, got {value!r}")
         setattr(new, key, v)
     return new
 
@@ -385,6 +398,8 @@ class TaskModel:
         # the target filters whose tool has been far from them this episode (target_hold_arm)
         self._hold_armed: set[tuple[str, int] | tuple[str, int, int]] = set()
         self._F: tuple[Any, np.ndarray] | None = None  # (the cameras, F_right_left)
+        # (camera, constraint) -> (the target line as chosen, as turned) (target_snap)
+        self._target_snaps: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def set_run_time(self, **values: Any) -> None:
         """Change fields of :data:`RUN_TIME` (the pruning sizes, ``stick``...) of a loaded model
@@ -416,7 +431,7 @@ class TaskModel:
         if self.cfg.line_pixels:
             feats.line_image = line_image(np.asarray(image))
         gray = None
-        if self.cfg.line_snap > 0:
+        if self.cfg.line_snap > 0 or self.cfg.target_snap > 0:
             gray = feats.gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
         if not self.keeps_history:
             return feats
@@ -443,6 +458,7 @@ class TaskModel:
         self._picks.clear()
         self._votes.clear()
         self._hold_armed.clear()
+        self._target_snaps.clear()
 
     def _followed(self, feats: Features, camera: str, index: int, kind: str
                   ) -> tuple[np.ndarray, _Pick] | None:
@@ -637,11 +653,33 @@ class TaskModel:
                 self.cfg.line_snap * _px_scale(feats), self.cfg.line_snap_window,
                 self.cfg.line_snap_keep)
             px = graphs.orient_lines(px, c.kind)  # a turned line may now point up the image
+        if self.cfg.target_snap > 0 and c.kind == "line_to_line" and feats.gray is not None:
+            target = list(groups[1])
+            px = px.copy()
+            px[0, target] = self._target_snapped(feats, v.camera, ci, px[0, target])
+            px = graphs.orient_lines(px, c.kind)
         if c.kind == "point_to_point" and v.tool_point is None:
             v.tool_point = px[0, groups[0][0]]
         v.out.append(Selection(c, v.camera, inst, px, r.probs[top].numpy().astype(np.float64),
                                r.z[top].numpy(), c.error(px), r.n_candidates))
         v.picks.append(_next_pick(feats.xy[inst[0]], inst[0], r.followed, groups))
+
+    def _target_snapped(self, feats: Features, camera: str, index: int, ends: np.ndarray
+                        ) -> np.ndarray:
+        """The target line ``ends`` (2, 2) turned to the edges around it (``target_snap``),
+        from the image in which this choice was first sent: a target stands still, and in
+        later frames the hammer may lie over it. -> (2, 2)."""
+        key = (camera, index)
+        was = self._target_snaps.get(key)
+        if was is not None and np.allclose(was[0], ends, atol=0.5):
+            return was[1]
+        assert feats.gray is not None
+        a, b = edges.snap_line(feats.gray, ends[0], ends[1],
+                               self.cfg.target_snap * _px_scale(feats),
+                               self.cfg.target_snap_window, 0.0, mean=True)
+        out = np.stack([a, b])
+        self._target_snaps[key] = (np.array(ends, np.float64), out)
+        return out
 
     def _keep(self, v: _View) -> None:
         if self.keeps_history:

@@ -75,3 +75,39 @@ def test_bad_arguments_are_refused() -> None:
         edges.edge_direction(_bar(), a, b, 0, 45)
     with pytest.raises(ValueError, match="window_deg"):
         edges.edge_direction(_bar(), a, b, 15, 90)
+
+
+def _nail(tilt_deg: float) -> np.ndarray:
+    """A thin dark shaft, 3 px wide and 40 long, tilted ``tilt_deg`` from the vertical (+u at
+    the bottom), drawn without anti-aliasing: a staircase of a few steps, as rendered."""
+    gray = np.full((120, 120), 190, np.uint8)
+    t = np.radians(tilt_deg)
+    for y in range(40, 80):
+        x = 60.0 + (y - 40) * np.tan(t)
+        gray[y, int(round(x - 1.5)):int(round(x + 1.5))] = 60
+    return gray
+
+
+@pytest.mark.parametrize("tilt", [0.0, 3.0, 5.0])
+def test_the_mean_direction_finds_a_thin_shaft_the_histograms_peak_misses(tilt: float) -> None:
+    gray = _nail(tilt)
+    # a pick from one side of the shaft's top to the other side lower down: 8.5-13 degrees off
+    x0 = 60.0 - 1.5
+    a, b = np.array([x0, 40.0]), np.array([x0 + 3.0 + 20 * np.tan(np.radians(tilt)), 60.0])
+
+    def tilt_of(p: np.ndarray, q: np.ndarray) -> float:
+        d = q - p
+        return float(np.degrees(np.arctan2(d[0], d[1])))  # from +v towards +u, as the tilt
+
+    a2, b2 = edges.snap_line(gray, a, b, band_px=3, window_deg=20, keep_deg=0, mean=True)
+    # the staircase holds the shaft's own direction to about a degree (3 degrees over its
+    # 40 rows is a step of 2 px)
+    assert tilt_of(a2, b2) == pytest.approx(tilt, abs=1.0)
+    np.testing.assert_allclose(0.5 * (a2 + b2), 0.5 * (a + b))
+    if tilt > 0:  # the histogram's peak is the staircase's vertical runs
+        a3, b3 = edges.snap_line(gray, a, b, band_px=3, window_deg=20, keep_deg=0)
+        assert abs(tilt_of(a3, b3) - tilt) > 2.0 * abs(tilt_of(a2, b2) - tilt)
+    turn = edges.mean_edge_direction(gray, a, b, 3, 20)
+    back = edges.mean_edge_direction(gray, b, a, 3, 20)
+    assert turn is not None and back is not None and turn == pytest.approx(back, abs=0.3)  # the grid starts at the first end
+    assert edges.mean_edge_direction(np.full_like(gray, 90), a, b, 3, 20) is None

@@ -452,3 +452,45 @@ def test_line_snap_turns_the_chosen_tool_line_to_the_edges_and_nothing_else() ->
     np.testing.assert_allclose(ll2.error, ll2.constraint.error(ll2.pixels))  # psi of what is sent
     with pytest.raises(ValueError, match="line_snap_window must be in"):
         _model(False).set_run_time(line_snap_window=90)
+
+
+def test_target_snap_turns_the_target_line_once_per_choice() -> None:
+    import cv2
+    from covgs_perception.learn import edges
+
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+    def select(m: TaskModel, gray: np.ndarray | None = None) -> list:
+        feats = m.features(img, "cam0", 1.0)
+        if gray is not None:
+            feats.gray = gray  # what the camera sees now, the features as they were
+        return m.select_features(feats, "cam0", top_p=3)
+
+    def ends(px: np.ndarray) -> set:
+        return {tuple(np.round(p, 6)) for p in px}
+
+    pp, ll = select(_model(False, stick=0.0))
+    m = _model(False, stick=0.0)
+    m.set_run_time(target_snap=3.0)
+    pp2, ll2 = select(m)
+    np.testing.assert_array_equal(pp.pixels, pp2.pixels)  # points are not lines
+    np.testing.assert_array_equal(ll.inst, ll2.inst)  # the same choice...
+    np.testing.assert_array_equal(ll.pixels[1:], ll2.pixels[1:])  # ...only its first sent
+    assert ends(ll.pixels[0, :2]) == ends(ll2.pixels[0, :2])  # the tool's line stays
+    scale = float(np.hypot(*img.shape[1::-1])) / 800.0
+    a, b = edges.snap_line(gray, ll.pixels[0, 2], ll.pixels[0, 3], 3.0 * scale, 20.0, 0.0,
+                           mean=True)
+    assert not np.allclose(ll.pixels[0, 2:], ll2.pixels[0, 2:])  # this favourite does turn
+    assert ends(ll2.pixels[0, 2:]) == ends(np.stack([a, b]))
+    np.testing.assert_allclose(ll2.error, ll2.constraint.error(ll2.pixels))  # psi of what is sent
+    # the same choice later keeps the line turned in the image it was first sent in (the
+    # hammer may lie over the nail by then): an image without edges would leave it unturned
+    flat = np.full_like(gray, 128)
+    _, ll3 = select(m, flat)
+    assert ends(ll3.pixels[0, 2:]) == ends(ll2.pixels[0, 2:])
+    m.reset_motion()  # a new episode works it out afresh
+    _, ll4 = select(m, flat)
+    assert ends(ll4.pixels[0, 2:]) == ends(ll.pixels[0, 2:])
+    with pytest.raises(ValueError, match="target_snap_window must be in"):
+        _model(False).set_run_time(target_snap_window=0)
