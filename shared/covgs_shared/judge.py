@@ -24,7 +24,7 @@ MARGIN_PX = 4.0
 ANGLE_DEG = 10.0
 
 __all__ = ["ANGLE_DEG", "MARGIN_PX", "correct", "correct_parts", "in_tube", "line_ok",
-           "part_angles_deg", "point_ok", "truth_px"]
+           "part_misses", "point_ok", "truth_px"]
 
 
 def truth_px(truth: Truth, cam: str, name: str) -> np.ndarray:
@@ -75,12 +75,14 @@ def correct_parts(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: s
             line_ok(px[2], px[3], truth, cam, K, spec.target))
 
 
-def part_angles_deg(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str
-                    ) -> tuple[float | None, float | None]:
-    """The image angle in degrees, in [0, 90], of the tool's and of the target's line part of
-    one instance's pixels (k, 2) to the projection of its truth axis; None for a point part,
-    NaN for non-finite pixels. Beside the pass/fail of :func:`correct_parts` it tells a line
-    that is a few degrees off, which the 10-degree test passes, from one on the axis."""
+def part_misses(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str
+                ) -> dict[str, float]:
+    """How far each part of one instance's pixels (k, 2), in node order, lies from its truth:
+    ``{tool,target}_angle_deg`` for a line part (its image angle to the projection of its truth
+    axis, in [0, 90]) and ``{tool,target}_offset_px`` for a point part (its pixel distance to
+    its truth point); NaN for non-finite pixels. Beside the pass/fail of
+    :func:`correct_parts` they tell a choice a few degrees or pixels off, which the test
+    passes, from one on its truth."""
     px = np.asarray(pixels, np.float64)
 
     def angle(ya: np.ndarray, yb: np.ndarray, name: str) -> float:
@@ -90,11 +92,19 @@ def part_angles_deg(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam:
         b = truth_px(truth, cam, f"{name}.to")
         return float(geometry.line_angle_deg(ya, yb, a[:2], b[:2]))
 
+    def offset(y: np.ndarray, name: str) -> float:
+        if not np.isfinite(y).all():
+            return float("nan")
+        return float(np.linalg.norm(y - truth_px(truth, cam, name)[:2]))
+
     if spec.kind == "point_to_point":
-        return None, None
+        return {"tool_offset_px": offset(px[0], spec.tool),
+                "target_offset_px": offset(px[1], spec.target)}
     if spec.kind == "point_to_line":
-        return None, angle(px[1], px[2], spec.target)
-    return angle(px[0], px[1], spec.tool), angle(px[2], px[3], spec.target)
+        return {"tool_offset_px": offset(px[0], spec.tool),
+                "target_angle_deg": angle(px[1], px[2], spec.target)}
+    return {"tool_angle_deg": angle(px[0], px[1], spec.tool),
+            "target_angle_deg": angle(px[2], px[3], spec.target)}
 
 
 def correct(spec: ConstraintSpec, pixels: np.ndarray, truth: Truth, cam: str, K: np.ndarray

@@ -52,17 +52,19 @@ def test_the_parts_are_judged_each_on_its_own() -> None:
     assert judge.correct_parts(ll, np.full((4, 2), np.nan), t, "c", K) == (False, False)
 
 
-def test_the_line_parts_angles_to_their_axes() -> None:
+def test_how_far_each_part_lies_from_its_truth() -> None:
     pp, ll = load_task("hammering").constraints
     t = _truth()
     tilted = np.array([[99, 98], [106, 60], [99, 120], [101, 150]])
-    tool, target = judge.part_angles_deg(ll, tilted, t, "c")
+    m = judge.part_misses(ll, tilted, t, "c")
     # the head axis is vertical: atan(7 / 38); the nail's line atan(2 / 30)
-    assert tool == pytest.approx(np.degrees(np.arctan2(7, 38)))
-    assert target == pytest.approx(np.degrees(np.arctan2(2, 30)))
-    assert judge.part_angles_deg(pp, np.array([[109, 100], [100, 112]]), t, "c") == (None, None)
-    tool, target = judge.part_angles_deg(ll, np.full((4, 2), np.nan), t, "c")
-    assert np.isnan(tool) and np.isnan(target)
+    assert m == pytest.approx({"tool_angle_deg": np.degrees(np.arctan2(7, 38)),
+                               "target_angle_deg": np.degrees(np.arctan2(2, 30))})
+    # the face centre at (100, 100), the nail top at (100, 110)
+    assert judge.part_misses(pp, np.array([[103, 104], [100, 112]]), t, "c") == pytest.approx(
+        {"tool_offset_px": 5.0, "target_offset_px": 2.0})
+    m = judge.part_misses(ll, np.full((4, 2), np.nan), t, "c")
+    assert set(m) == {"tool_angle_deg", "target_angle_deg"} and all(np.isnan(list(m.values())))
 
 
 def test_in_tube_is_the_segment_plus_radius_and_margin() -> None:

@@ -45,10 +45,12 @@ right in every camera, judged against the truth of the same frame
 holds the mean over its trials. ``selection_series[kind]``: per step as ``error_norms``,
 ``right`` (1/0), ``tool_right`` and ``target_right`` (each part's own test, 1/0: which side
 of a constraint went wrong), ``error`` (that constraint's error norm over the cameras, in its
-own units: pixels, sines), ``score`` (the least top-1 selection score over the cameras) and,
-for a constraint with line parts, ``tool_angle_deg`` and ``target_angle_deg`` (each line's
-image angle to its truth axis, the larger over the cameras, degrees; the series is absent
-where no frame had the line in every view): a line a few degrees off passes the 10-degree test.
+own units: pixels, sines), ``score`` (the least top-1 selection score over the cameras) and
+each part's miss, the larger over the cameras: ``tool_angle_deg`` / ``target_angle_deg`` for
+a line part (its image angle to its truth axis), ``tool_offset_px`` / ``target_offset_px`` for
+a point part (its pixel distance to its truth point); absent where no frame had the part in
+every view. A line a few degrees off, or a point on the face but off its centre, passes the
+test of ``right``.
 ``truth_series``: per step as ``error_norms``, the judge's ``distance_mm`` and ``angle_deg``.
 """
 
@@ -75,7 +77,7 @@ import msgpack
 import numpy as np
 import zenoh
 from covgs_shared.bus import SessionArgs, add_session_args, alive, open_session
-from covgs_shared.judge import correct_parts, part_angles_deg
+from covgs_shared.judge import correct_parts, part_misses
 from covgs_shared.messages import KIND_ABBREV, ControllerState, GeometricError, JointCommand, Truth
 from covgs_shared.procs import PARENT_PID_ENV, free_port, signal_group
 from covgs_shared.task import ConstraintSpec, load_task
@@ -281,9 +283,9 @@ class Watcher:
         # frame -> {constraint kind: (the error's norm over the cameras, in its own units
         # (pixels, sines), the least top-1 score over the cameras)}
         self.sizes: dict[int, dict[str, tuple[float, float]]] = {}
-        # frame -> {constraint kind: (the tool's, the target's line part's largest image angle
-        # to its truth axis over the cameras, degrees; NaN for a point part)}
-        self.angles: dict[int, dict[str, tuple[float, float]]] = {}
+        # frame -> {constraint kind: {judge.part_misses' key: the larger over the cameras, NaN
+        # where a camera's part had no finite pixels}}
+        self.misses: dict[int, dict[str, dict[str, float]]] = {}
         self._unjudged: dict[int, GeometricError] = {}
         self._subs = [
             session.declare_subscriber(keys.sim_truth, self._cb(Truth, self._on_truth)),
@@ -345,7 +347,7 @@ class Watcher:
         parts: dict[str, tuple[bool, bool]] = {}
         sq: dict[str, float] = {}
         score: dict[str, float] = {}
-        angles: dict[str, tuple[float, float]] = {}
+        misses: dict[str, dict[str, float]] = {}
         for b in e.blocks:
             spec = self.specs.get(b.name)
             if spec is None or b.camera not in self.Ks or b.camera not in t.points_px:
@@ -353,21 +355,22 @@ class Watcher:
             tool_ok, target_ok = correct_parts(spec, b.pixels, t, b.camera, self.Ks[b.camera])
             was = parts.get(b.kind, (True, True))
             parts[b.kind] = (was[0] and tool_ok, was[1] and target_ok)
-            tool_deg, target_deg = part_angles_deg(spec, b.pixels, t, b.camera)
-            was_deg = angles.get(b.kind, (-math.inf, -math.inf))
-            # max() would drop a NaN (a view without its line) in favour of the other view's angle
-            angles[b.kind] = (_worse(was_deg[0], tool_deg), _worse(was_deg[1], target_deg))
+            kind_misses = misses.setdefault(b.kind, {})
+            for key, v in part_misses(spec, b.pixels, t, b.camera).items():
+                # max() would drop a NaN (a view without its part) for the other view's value
+                was_v = kind_misses.get(key, -math.inf)
+                kind_misses[key] = math.nan if math.isnan(was_v) or math.isnan(v) else max(was_v, v)
             sq[b.kind] = sq.get(b.kind, 0.0) + float(np.sum(np.square(b.error)))
             top = float(b.scores[0]) if b.scores.size else math.nan
             score[b.kind] = min(score.get(b.kind, math.inf), top)
         self.parts[e.image_seq] = parts
         self.sizes[e.image_seq] = {k: (math.sqrt(v), score[k]) for k, v in sq.items()}
-        self.angles[e.image_seq] = angles
+        self.misses[e.image_seq] = misses
         if len(self.parts) > 4096:
             for k in sorted(self.parts)[:-2048]:
                 del self.parts[k]
                 self.sizes.pop(k, None)
-                self.angles.pop(k, None)
+                self.misses.pop(k, None)
 
     def _on_command(self, c: JointCommand) -> None:
         if c.source != KICK_SOURCE:
@@ -387,13 +390,6 @@ class Watcher:
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
-
-
-def _worse(was: float, deg: float | None) -> float:
-    """The larger of two views' angles, NaN if either is NaN or the part is a point (None)."""
-    if deg is None or math.isnan(was) or math.isnan(deg):
-        return math.nan
-    return max(was, deg)
 
 
 def step_series(states: list[ControllerState], f0: int,
@@ -438,12 +434,13 @@ def truth_series(judged: dict[int, TrialErrors], f0: int, last: int
 
 def selection_series(right: dict[int, dict[str, bool]], sizes: dict[int, dict[str, tuple[float, float]]],
                      f0: int, last: int, parts: dict[int, dict[str, tuple[bool, bool]]] | None = None,
-                     angles: dict[int, dict[str, tuple[float, float]]] | None = None
+                     misses: dict[int, dict[str, dict[str, float]]] | None = None
                      ) -> dict[str, dict[str, list[float | None]]]:
     """Per constraint kind, ``{"right", "tool_right", "target_right", "error", "score"}`` per
-    frame ``f0..last`` (None where the frame's selection was not judged), and for a kind with
-    line parts ``tool_angle_deg`` / ``target_angle_deg``; see :class:`TrialResult`. ``parts``,
-    ``angles``: the Watcher's per-part judgement and line angles (None: no such series)."""
+    frame ``f0..last`` (None where the frame's selection was not judged), and the parts'
+    misses (``tool_angle_deg``, ``target_offset_px``...: :func:`covgs_shared.judge.part_misses`,
+    a series where some frame had it in every camera); see :class:`TrialResult`. ``parts``,
+    ``misses``: the Watcher's per-part judgement and misses (None: no such series)."""
     n = max(0, last - f0 + 1)
     kinds = sorted({k for f in range(f0, last + 1) for k in right.get(f, {})})
     out: dict[str, dict[str, list[float | None]]] = {
@@ -457,11 +454,9 @@ def selection_series(right: dict[int, dict[str, bool]], sizes: dict[int, dict[st
             part = None if parts is None else parts.get(f0 + i, {}).get(k)
             if part is not None:
                 out[k]["tool_right"][i], out[k]["target_right"][i] = float(part[0]), float(part[1])
-            deg = None if angles is None else angles.get(f0 + i, {}).get(k)
-            if deg is not None:
-                for side, v in zip(("tool_angle_deg", "target_angle_deg"), deg, strict=True):
-                    if not math.isnan(v):  # NaN: a point part, or a view without its line
-                        out[k].setdefault(side, [None] * n)[i] = v
+            for key, v in ({} if misses is None else misses.get(f0 + i, {}).get(k, {})).items():
+                if not math.isnan(v):  # NaN: a view without its part
+                    out[k].setdefault(key, [None] * n)[i] = v
             size = sizes.get(f0 + i, {}).get(k)
             if size is not None:
                 out[k]["error"][i] = size[0] if math.isfinite(size[0]) else None
@@ -498,7 +493,7 @@ class TrialResult:
     selection_right: dict[str, float] = field(default_factory=dict)
     # per constraint kind, per step as error_norms: {"right", "tool_right", "target_right": 1/0,
     # "error": the error's norm in its own units (pixels, sines), "score": the top-1 selection
-    # score, line parts' "tool_angle_deg", "target_angle_deg"} (None: not judged)
+    # score, the parts' misses "tool_angle_deg", "target_offset_px"...} (None: not judged)
     selection_series: dict[str, dict[str, list[float | None]]] = field(default_factory=dict)
     # per step as error_norms: the judge's distance_mm and angle_deg (truth_series)
     truth_series: dict[str, list[float | None]] = field(default_factory=dict)
@@ -688,7 +683,7 @@ class TrialRunner:
                 selection_right = {kind: float(np.mean([r[kind] for r in judged if kind in r]))
                                    for kind in kinds}
                 series = selection_series(right, self.watch.sizes, f0, end.frame_id,
-                                          self.watch.parts, self.watch.angles)
+                                          self.watch.parts, self.watch.misses)
                 judged_series = truth_series(self.watch.judged, f0, end.frame_id)
         finally:
             self.services.stop("controller")

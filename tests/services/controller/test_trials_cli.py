@@ -59,7 +59,9 @@ def test_trials_with_the_oracle_report_success_per_hammer(tmp_path):
     assert all(pp["score"][i] == 1.0 for i in judged)  # the oracle is sure
     assert "tool_angle_deg" not in pp  # points have no direction
     ll_deg = [v for v in series["line_to_line"]["tool_angle_deg"] if v is not None]
-    assert len(ll_deg) >= d["steps"] - 2 and max(ll_deg) < 1e-3  # the truth's own lines
+    assert len(ll_deg) >= d["steps"] - 2 and max(ll_deg) < 1e-3  # the truth's own lines...
+    pp_px = [v for v in pp["tool_offset_px"] if v is not None]
+    assert len(pp_px) >= d["steps"] - 2 and max(pp_px) < 1e-3  # ...and points
     assert "selection right: LL 100% PP 100%" in run.stdout
     # the judge's errors per step: from the grasp's distance down to the final one
     dist = d["truth_series"]["distance_mm"]
@@ -78,16 +80,16 @@ def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
     w = Watcher.__new__(Watcher)  # the judging part only: no session
     w.specs = {c.name: c for c in task.constraints}
     w.Ks, w.parts, w.sizes, w._unjudged, w.truths = {"left": K, "right": K}, {}, {}, {}, {}
-    w.angles = {}
+    w.misses = {}
     truth = make_truth([0.6, 0.0, 0.095], [0.0, 0.0, -1.0])
     truth.radii.update({"nail.top": 0.003, "hammer.head_axis": 0.015, "nail.axis": 0.003})
     right = oracle_error(task, truth)
     w._judge(right, truth)
     assert w.right[truth.frame_id] == {"point_to_point": True, "line_to_line": True}
-    # the truth's lines lie on their axes; a point part has no angle
-    tool_deg, target_deg = w.angles[truth.frame_id]["line_to_line"]
-    assert tool_deg == pytest.approx(0.0, abs=1e-6) and target_deg == pytest.approx(0.0, abs=1e-6)
-    assert all(math.isnan(v) for v in w.angles[truth.frame_id]["point_to_point"])
+    # the truth's lines lie on their axes, its points on theirs
+    assert w.misses[truth.frame_id] == {
+        "line_to_line": pytest.approx({"tool_angle_deg": 0.0, "target_angle_deg": 0.0}, abs=1e-6),
+        "point_to_point": pytest.approx({"tool_offset_px": 0.0, "target_offset_px": 0.0}, abs=1e-6)}
     turned = oracle_error(task, truth)
     ll_right = next(i for i, b in enumerate(turned.blocks)
                     if b.kind == "line_to_line" and b.camera == "right")
@@ -98,8 +100,8 @@ def test_the_watcher_judges_each_cameras_selection_against_its_frames_truth():
     px[0], px[1] = mid - half, mid + half  # the right view's tool line turned 7 degrees
     turned.blocks[ll_right].pixels = px
     w._judge(turned, truth)
-    tool_deg, target_deg = w.angles[truth.frame_id]["line_to_line"]
-    assert tool_deg == pytest.approx(7.0) and target_deg == pytest.approx(0.0, abs=1e-6)
+    ll = w.misses[truth.frame_id]["line_to_line"]
+    assert ll == pytest.approx({"tool_angle_deg": 7.0, "target_angle_deg": 0.0}, abs=1e-6)
     assert w.right[truth.frame_id]["line_to_line"]  # within the 10-degree test still
     wrong = oracle_error(task, truth)
     wrong.blocks[2].pixels = wrong.blocks[2].pixels + 60.0  # the right camera's PP, elsewhere
@@ -125,11 +127,13 @@ def test_selection_series_lines_the_judged_frames_up_by_step():
     sizes = {10: {"point_to_point": (30.0, 0.9)},
              12: {"point_to_point": (5.0, 0.4), "line_to_line": (0.1, float("nan"))}}
     parts = {10: {"point_to_point": (True, True)}, 12: {"point_to_point": (True, False)}}
-    angles = {10: {"point_to_point": (math.nan, math.nan)},
-              12: {"point_to_point": (math.nan, math.nan), "line_to_line": (6.5, math.nan)}}
-    s = selection_series(right, sizes, f0=10, last=13, parts=parts, angles=angles)
+    misses = {10: {"point_to_point": {"tool_offset_px": 3.0}},
+              12: {"point_to_point": {"tool_offset_px": math.nan},
+                   "line_to_line": {"tool_angle_deg": 6.5, "target_angle_deg": math.nan}}}
+    s = selection_series(right, sizes, f0=10, last=13, parts=parts, misses=misses)
     assert s["line_to_line"].pop("tool_angle_deg") == [None, None, 6.5, None]
     assert "target_angle_deg" not in s["line_to_line"]  # never seen in every view
+    assert s["point_to_point"].pop("tool_offset_px") == [3.0, None, None, None]
     assert s["point_to_point"].pop("tool_right") == [1.0, None, 1.0, None]
     assert s["point_to_point"].pop("target_right") == [1.0, None, 0.0, None]
     assert s["line_to_line"].pop("tool_right") == [None] * 4  # judged, but without parts
