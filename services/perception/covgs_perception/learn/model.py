@@ -193,8 +193,10 @@ class ModelConfig:
     # (session 35: near the nail B's tool line was 1-2 degrees off in the worse view, the
     # target's 6, the head 6-10 degrees off in 3D). The mean, not session 28's histogram peak:
     # a thin shaft's staircase fills 1-degree bins unevenly. Worked out once per target
-    # choice, in the image it was first sent in: the hammer may lie over the nail later. 0: off
-    target_snap: float = 0.0
+    # choice, in the image it was first sent in: the hammer may lie over the nail later. On
+    # since session 35 (40 paired trials of B, C and D: the median final angle 9.5 -> 7.0
+    # degrees, B's 7.3 -> 1.4; successes 13 -> 14; perception README). 0: off
+    target_snap: float = 3.0
     target_snap_window: float = 20.0
 
 

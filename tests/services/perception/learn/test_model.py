@@ -139,7 +139,12 @@ def test_the_target_vote_votes_each_part_on_its_own_and_holds_the_target_still()
         assert tool.turn == (m.cfg.vote_turn if len(tool_nodes) == 2 else 0.0)
         sent = tool._turned if tool.turn else tool._current.xy
         np.testing.assert_array_equal(got[ci][tool_nodes], sent)
-        np.testing.assert_array_equal(got[ci][target_nodes], target._current.xy)
+        if len(target_nodes) == 2:  # a target line: turned to its edges (target_snap)
+            chosen, turned = m._target_snaps[("cam0", ci)]
+            np.testing.assert_array_equal(chosen, target._current.xy)
+            assert {tuple(p) for p in got[ci][target_nodes]} == {tuple(p) for p in turned}
+        else:
+            np.testing.assert_array_equal(got[ci][target_nodes], target._current.xy)
     with pytest.raises(ValueError, match="target_vote must be < 1"):
         m.set_run_time(target_vote=1)
 
@@ -470,9 +475,11 @@ def test_target_snap_turns_the_target_line_once_per_choice() -> None:
     def ends(px: np.ndarray) -> set:
         return {tuple(np.round(p, 6)) for p in px}
 
-    pp, ll = select(_model(False, stick=0.0))
+    plain = _model(False, stick=0.0)
+    plain.set_run_time(target_snap=0.0)
+    pp, ll = select(plain)
     m = _model(False, stick=0.0)
-    m.set_run_time(target_snap=3.0)
+    assert m.cfg.target_snap == 3.0  # on by default
     pp2, ll2 = select(m)
     np.testing.assert_array_equal(pp.pixels, pp2.pixels)  # points are not lines
     np.testing.assert_array_equal(ll.inst, ll2.inst)  # the same choice...
