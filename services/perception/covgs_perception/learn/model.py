@@ -190,7 +190,7 @@ class ModelConfig:
     # the nail is short in the image (26 px) and its line's keypoints are ORB corners of its
     # head's rim and its shaft's side, so the line sent leans 4-6 degrees off the nail's axis
     # in a view, held for a whole trial, and the controller makes the head parallel to it
-    # (session 35: near the nail B's tool line was 1-2 degrees off in the worse view, the
+    # (session 35: near the nail B's tool line was 0.6-3 degrees off in the worse view, the
     # target's 6, the head 6-10 degrees off in 3D). The mean, not session 28's histogram peak:
     # a thin shaft's staircase fills 1-degree bins unevenly. Worked out once per target
     # choice, in the image it was first sent in: the hammer may lie over the nail later. On
