@@ -658,7 +658,8 @@ class TaskModel:
         if self.cfg.target_snap > 0 and c.kind == "line_to_line" and feats.gray is not None:
             target = list(groups[1])
             px = px.copy()
-            px[0, target] = self._target_snapped(feats, v.camera, ci, px[0, target])
+            px[0, target] = self._target_snapped(feats.gray, _px_scale(feats), v.camera, ci,
+                                                 px[0, target])
             px = graphs.orient_lines(px, c.kind)
         if c.kind == "point_to_point" and v.tool_point is None:
             v.tool_point = px[0, groups[0][0]]
@@ -666,8 +667,8 @@ class TaskModel:
                                r.z[top].numpy(), c.error(px), r.n_candidates))
         v.picks.append(_next_pick(feats.xy[inst[0]], inst[0], r.followed, groups))
 
-    def _target_snapped(self, feats: Features, camera: str, index: int, ends: np.ndarray
-                        ) -> np.ndarray:
+    def _target_snapped(self, gray: np.ndarray, px_scale: float, camera: str, index: int,
+                        ends: np.ndarray) -> np.ndarray:
         """The target line ``ends`` (2, 2) turned to the edges around it (``target_snap``),
         from the image in which this choice was first sent: a target stands still, and in
         later frames the hammer may lie over it. -> (2, 2)."""
@@ -675,9 +676,7 @@ class TaskModel:
         was = self._target_snaps.get(key)
         if was is not None and np.allclose(was[0], ends, atol=0.5):
             return was[1]
-        assert feats.gray is not None
-        a, b = edges.snap_line(feats.gray, ends[0], ends[1],
-                               self.cfg.target_snap * _px_scale(feats),
+        a, b = edges.snap_line(gray, ends[0], ends[1], self.cfg.target_snap * px_scale,
                                self.cfg.target_snap_window, 0.0, mean=True)
         out = np.stack([a, b])
         self._target_snaps[key] = (np.array(ends, np.float64), out)
