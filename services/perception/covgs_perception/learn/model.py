@@ -50,7 +50,7 @@ from covgs_shared import geometry
 from covgs_shared.messages import ConstraintBlock
 from covgs_shared.task import ConstraintSpec, TaskSpec
 
-from covgs_perception.learn import edges, graphs, stereo
+from covgs_perception.learn import blobs, edges, graphs, stereo
 from covgs_perception.learn.features import (
     MOTION_DT,
     FeatureExtractor,
@@ -198,6 +198,14 @@ class ModelConfig:
     # degrees, B's 7.3 -> 1.4; successes 13 -> 14; perception README). 0: off
     target_snap: float = 3.0
     target_snap_window: float = 20.0
+    # run time, >= 0: the chosen point-to-point target point moved to the centre of the
+    # strongest blob within this many px (640 x 480 view) of it (learn.blobs.blob_centre).
+    # Why: its keypoint is an ORB corner of the nail head's rim, 4.6 px off the top in one
+    # view and 7.5 px the other way in the other, so the point the face is driven to lies
+    # 15 mm from the nail's top in 3-D, most of B's 20 mm face radius (session 36: on the
+    # evaluation videos within 3 px of the top in 4-15% of frames, with 8 px in 88-99%).
+    # Worked out once per target choice, like target_snap. 0: off
+    target_centre: float = 0.0
 
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
@@ -206,7 +214,7 @@ RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_in
             "vote_smooth", "vote_turn", "target_vote", "target_hold", "target_hold_arm",
             "self_mask", "couple", "couple_radius", "stereo", "stereo_line", "stereo_top",
             "line_snap", "line_snap_window", "line_snap_keep", "target_snap",
-            "target_snap_window")
+            "target_snap_window", "target_centre")
 
 
 def run_time_config(cfg: ModelConfig, **values: Any) -> ModelConfig:
@@ -400,7 +408,8 @@ class TaskModel:
         # the target filters whose tool has been far from them this episode (target_hold_arm)
         self._hold_armed: set[tuple[str, int] | tuple[str, int, int]] = set()
         self._F: tuple[Any, np.ndarray] | None = None  # (the cameras, F_right_left)
-        # (camera, constraint) -> (the target line as chosen, as turned) (target_snap)
+        # (camera, constraint) -> (the target part as chosen, as refined) (target_snap for a
+        # line, target_centre for a point)
         self._target_snaps: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def set_run_time(self, **values: Any) -> None:
@@ -433,7 +442,7 @@ class TaskModel:
         if self.cfg.line_pixels:
             feats.line_image = line_image(np.asarray(image))
         gray = None
-        if self.cfg.line_snap > 0 or self.cfg.target_snap > 0:
+        if self.cfg.line_snap > 0 or self.cfg.target_snap > 0 or self.cfg.target_centre > 0:
             gray = feats.gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
         if not self.keeps_history:
             return feats
@@ -658,28 +667,39 @@ class TaskModel:
         if self.cfg.target_snap > 0 and c.kind == "line_to_line" and feats.gray is not None:
             target = list(groups[1])
             px = px.copy()
-            px[0, target] = self._target_snapped(feats.gray, _px_scale(feats), v.camera, ci,
+            px[0, target] = self._target_refined(feats.gray, _px_scale(feats), v.camera, ci,
                                                  px[0, target])
             px = graphs.orient_lines(px, c.kind)
+        if self.cfg.target_centre > 0 and c.kind == "point_to_point" and feats.gray is not None:
+            target = list(groups[1])
+            px = px.copy()
+            px[0, target] = self._target_refined(feats.gray, _px_scale(feats), v.camera, ci,
+                                                 px[0, target])
         if c.kind == "point_to_point" and v.tool_point is None:
             v.tool_point = px[0, groups[0][0]]
         v.out.append(Selection(c, v.camera, inst, px, r.probs[top].numpy().astype(np.float64),
                                r.z[top].numpy(), c.error(px), r.n_candidates))
         v.picks.append(_next_pick(feats.xy[inst[0]], inst[0], r.followed, groups))
 
-    def _target_snapped(self, gray: np.ndarray, px_scale: float, camera: str, index: int,
-                        ends: np.ndarray) -> np.ndarray:
-        """The target line ``ends`` (2, 2) turned to the edges around it (``target_snap``),
-        from the image in which this choice was first sent: a target stands still, and in
-        later frames the hammer may lie over it. -> (2, 2)."""
+    def _target_refined(self, gray: np.ndarray, px_scale: float, camera: str, index: int,
+                        part: np.ndarray) -> np.ndarray:
+        """Constraint ``index``'s target ``part`` refined to the image: a line's ends (2, 2)
+        turned to the edges around it (``target_snap``), a point (1, 2) moved to its blob's
+        centre (``target_centre``); from the image in which this choice was first sent: a
+        target stands still, and in later frames the hammer may lie over it. -> its shape."""
         key = (camera, index)
         was = self._target_snaps.get(key)
-        if was is not None and np.allclose(was[0], ends, atol=0.5):
+        if was is not None and was[0].shape == part.shape and np.allclose(was[0], part,
+                                                                           atol=0.5):
             return was[1]
-        a, b = edges.snap_line(gray, ends[0], ends[1], self.cfg.target_snap * px_scale,
-                               self.cfg.target_snap_window, 0.0, mean=True)
-        out = np.stack([a, b])
-        self._target_snaps[key] = (np.array(ends, np.float64), out)
+        if len(part) == 1:
+            out = blobs.blob_centre(gray, part[0], self.cfg.target_centre * px_scale,
+                                    [s * px_scale for s in blobs.SIGMAS_PX])[None]
+        else:
+            a, b = edges.snap_line(gray, part[0], part[1], self.cfg.target_snap * px_scale,
+                                   self.cfg.target_snap_window, 0.0, mean=True)
+            out = np.stack([a, b])
+        self._target_snaps[key] = (np.array(part, np.float64), out)
         return out
 
     def _keep(self, v: _View) -> None:

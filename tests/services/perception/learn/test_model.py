@@ -501,3 +501,40 @@ def test_target_snap_turns_the_target_line_once_per_choice() -> None:
     assert ends(ll4.pixels[0, 2:]) == ends(ll.pixels[0, 2:])
     with pytest.raises(ValueError, match="target_snap_window must be in"):
         _model(False).set_run_time(target_snap_window=0)
+
+
+def test_target_centre_moves_the_target_point_once_per_choice() -> None:
+    import cv2
+    from covgs_perception.learn import blobs
+
+    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+    def select(m: TaskModel, gray: np.ndarray | None = None) -> list:
+        feats = m.features(img, "cam0", 1.0)
+        if gray is not None:
+            feats.gray = gray
+        return m.select_features(feats, "cam0", top_p=3)
+
+    plain = _model(False, stick=0.0)
+    assert plain.cfg.target_centre == 0.0
+    pp, ll = select(plain)
+    m = _model(False, stick=0.0)
+    m.set_run_time(target_centre=8.0)
+    pp2, ll2 = select(m)
+    np.testing.assert_array_equal(ll.pixels, ll2.pixels)  # lines are not points
+    np.testing.assert_array_equal(pp.inst, pp2.inst)  # the same choice...
+    np.testing.assert_array_equal(pp.pixels[1:], pp2.pixels[1:])  # ...only its first sent
+    np.testing.assert_array_equal(pp.pixels[0, 0], pp2.pixels[0, 0])  # the tool's point stays
+    scale = float(np.hypot(*img.shape[1::-1])) / 800.0
+    want = blobs.blob_centre(gray, pp.pixels[0, 1], 8.0 * scale,
+                             [s * scale for s in blobs.SIGMAS_PX])
+    assert not np.allclose(pp.pixels[0, 1], want)  # this favourite does move
+    np.testing.assert_array_equal(pp2.pixels[0, 1], want)
+    np.testing.assert_allclose(pp2.error, pp2.constraint.error(pp2.pixels))  # psi of what is sent
+    flat = np.full_like(gray, 128)  # where a blob centre would leave the point as it is
+    pp3, _ = select(m, flat)
+    np.testing.assert_array_equal(pp3.pixels[0, 1], want)  # held from the first image
+    m.reset_motion()
+    pp4, _ = select(m, flat)
+    np.testing.assert_array_equal(pp4.pixels[0, 1], pp.pixels[0, 1])
