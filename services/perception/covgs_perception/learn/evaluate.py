@@ -7,7 +7,17 @@ of one episode (selection is per camera). *Acc, all views* is the share of an ep
 frames whose selection is correct in every camera at once: the test the trials' judge
 applies to each error frame (``covgs eval trials``, "selection right"), so it is the figure
 that carries over to Table III; with two views right in a share p each, independently, it
-would be p^2. Methods: ``covgs`` (the model), ``random`` (a
+would be p^2. On two calibrated views a point-to-point choice's points are also triangulated
+(:func:`~covgs_perception.learn.stereo.triangulate`) and compared with the truth's 3-D
+points, per frame, as medians in mm: ``miss_tool_mm`` and ``miss_target_mm`` (each pick's
+distance to its truth point) and ``miss_meet_mm``::
+
+    |(X_tool - P_tool) - (X_target - P_target)|
+
+the distance between the truth points when the picks coincide (where the servo drives
+them), the floor a trial's final distance would sit on if the same features were held. A
+right choice (within the regions) can still miss by most of the face's radius, and two
+misses can cancel. Methods: ``covgs`` (the model), ``random`` (a
 uniformly random instance of the frame) and ``hand_tracking`` (the right features picked on
 the first frame from the truth, then tracked with pyramidal Lucas-Kanade; never re-picked).
 """
@@ -31,7 +41,7 @@ from covgs_shared.task import ConstraintSpec
 from covgs_perception.learn import data, graphs
 from covgs_perception.learn.features import Features
 from covgs_perception.learn.model import Selection, TaskModel, ensemble, load_model, parse_settings
-from covgs_perception.learn.stereo import CameraModel
+from covgs_perception.learn.stereo import CameraModel, triangulate
 
 METHODS = ("covgs", "random", "hand_tracking")
 
@@ -113,6 +123,9 @@ class VideoResult:
     correct: list[bool] = field(default_factory=list)
     norms: list[float] = field(default_factory=list)
     z0: list[float] = field(default_factory=list)
+    # per frame of a two-view episode, on its first camera's record of a point-to-point
+    # constraint: the 3-D misses (tool, target, meet) in mm (module doc)
+    miss: list[tuple[float, float, float]] = field(default_factory=list)
 
 
 def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
@@ -151,6 +164,7 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
                                              getattr(fr, "self_masks", {}).get(cam))
                          for cam in cams}
                 chosen = model.select_views(views, calib)  # each view alone unless `stereo`
+                frame_px: dict[tuple[str, int], dict[str, np.ndarray]] = {}
                 for cam in cams:
                     img, feats = np.asarray(fr.images[cam]), views[cam]
                     sels: list[Selection] = chosen[cam]
@@ -162,12 +176,20 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
                             "hand_tracking": trackers[(cam, i)].step(img, feats, fr.truth, cam),
                         }
                         for m, px in picks.items():
+                            frame_px.setdefault((m, i), {})[cam] = px
                             r = res[(m, cam, c.kind)]
                             r.correct.append(correct(c, px, fr.truth, cam, Ks[cam]))
                             r.norms.append(float(np.linalg.norm(c.error(px)))
                                            if np.isfinite(px).all() else float("nan"))
                         r = res[("covgs", cam, c.kind)]
                         r.z0.append(float(s.z[0, 0]) if len(s.inst) else float("nan"))
+                if len(cams) == 2 and all(cam in calib for cam in cams):
+                    for (m, i), by_cam in frame_px.items():
+                        c = model.task.constraints[i]
+                        if c.kind == "point_to_point":
+                            res[(m, cams[0], c.kind)].miss.append(point_misses_mm(
+                                c, calib[cams[0]], calib[cams[1]], by_cam[cams[0]],
+                                by_cam[cams[1]], fr.truth))
                     if (keep_frames and hammer not in examples and cam == cams[0]
                             and fi == min(n_ep // 2, (max_frames or n_ep) - 1)):
                         examples[hammer] = {"image": img, "selections": [
@@ -180,6 +202,22 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
                 log(f"evaluated {od.name} episode {ep.index} ({hammer})")
     return {"results": summarise(per_video), "videos": names, "examples": examples,
             "per_video": per_video}
+
+
+def point_misses_mm(spec: ConstraintSpec, left: CameraModel, right: CameraModel,
+                    px_left: np.ndarray, px_right: np.ndarray, truth: Truth
+                    ) -> tuple[float, float, float]:
+    """A point-to-point choice's 3-D misses (tool, target, meet) in mm (the module doc).
+
+    Shapes: px_left, px_right (2, 2) the (tool, target) pixels of each view; NaN pixels give
+    NaN misses."""
+    X = triangulate(left, right, np.asarray(px_left, np.float64)[:2],
+                    np.asarray(px_right, np.float64)[:2])
+    P = np.stack([np.asarray(truth.points_world[spec.tool], np.float64),
+                  np.asarray(truth.points_world[spec.target], np.float64)])
+    d = X - P
+    return (float(1e3 * np.linalg.norm(d[0])), float(1e3 * np.linalg.norm(d[1])),
+            float(1e3 * np.linalg.norm(d[0] - d[1])))
 
 
 def all_views_acc(views: list[VideoResult]) -> list[float]:
@@ -213,6 +251,12 @@ def summarise(per_video: list[VideoResult]) -> list[dict[str, Any]]:
         joint = all_views_acc(rs)
         cons = [conacc(r.norms) for r in rs if r.norms]
         cons = [x for x in cons if np.isfinite(x)]
+        miss = np.array([x for r in rs for x in r.miss], np.float64).reshape(-1, 3)
+        extra: dict[str, float] = {}
+        if np.isfinite(miss).all(axis=1).any():
+            med = np.nanmedian(miss, axis=0)
+            extra = {"miss_tool_mm": float(med[0]), "miss_target_mm": float(med[1]),
+                     "miss_meet_mm": float(med[2])}
         out.append({
             "method": m, "hammer": h, "constraint": c,
             "acc": float(np.mean(accs)) if accs else float("nan"),
@@ -222,6 +266,7 @@ def summarise(per_video: list[VideoResult]) -> list[dict[str, Any]]:
             "conacc": float(np.mean(cons)) if cons else float("nan"),
             "conacc_std": float(np.std(cons)) if cons else float("nan"),
             "frames": int(sum(len(r.correct) for r in rs)), "videos": len(rs),
+            **extra,
         })
     return out
 
@@ -235,16 +280,24 @@ PAPER = {("A", "point_to_point"): 1.0, ("A", "line_to_line"): 0.954,
 
 
 def report_table(results: list[dict[str, Any]]) -> str:
-    rows = ["| hammer | constraint | method | Acc | Acc, all views | ConAcc | frames | paper Acc |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = ["| hammer | constraint | method | Acc | Acc, all views | ConAcc | frames | paper Acc "
+            "| 3-D miss: tool / target / meet |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: (r["hammer"], r["constraint"], r["method"])):
         paper = PAPER.get((r["hammer"], r["constraint"]))
         rows.append(
             f"| {r['hammer']} | {r['constraint']} | {r['method']} | "
             f"{100 * r['acc']:.1f}% ± {100 * r['acc_std']:.1f} | {_all_views(r)} | "
             f"{r['conacc']:.2f} ± {r['conacc_std']:.2f} | {r['frames']} | "
-            f"{'' if paper is None or r['method'] != 'covgs' else f'{100 * paper:.1f}%'} |")
+            f"{'' if paper is None or r['method'] != 'covgs' else f'{100 * paper:.1f}%'} | "
+            f"{_misses(r)} |")
     return "\n".join(rows)
+
+
+def _misses(r: dict[str, Any]) -> str:
+    if "miss_meet_mm" not in r:  # a line, one view, or a file written before the field
+        return ""
+    return f"{r['miss_tool_mm']:.1f} / {r['miss_target_mm']:.1f} / {r['miss_meet_mm']:.1f} mm"
 
 
 def _all_views(r: dict[str, Any]) -> str:

@@ -86,6 +86,34 @@ def undistort(cam: CameraModel, y: np.ndarray) -> np.ndarray:
     return out.reshape(y.shape)
 
 
+def triangulate(left: CameraModel, right: CameraModel, y_left: np.ndarray,
+                y_right: np.ndarray) -> np.ndarray:
+    """The world point seen at pixel ``y_left`` in ``left`` and ``y_right`` in ``right``: the
+    linear (DLT) least-squares solution of ``y ~ K [R | t] X`` in both views, with
+    ``[R | t] = T_cam_world``, the pixels undistorted first. Non-finite pixels give NaN.
+
+    Shapes: y_left, y_right (..., 2) -> (..., 3) metres in the world frame."""
+    yl = np.asarray(y_left, np.float64)
+    yr = np.asarray(y_right, np.float64)
+    if yl.shape != yr.shape or yl.shape[-1:] != (2,):
+        raise ValueError(f"triangulate needs two (..., 2) pixel arrays of one shape, got "
+                         f"{yl.shape} and {yr.shape}")
+    lead = yl.shape[:-1]
+    yl, yr = yl.reshape(-1, 2), yr.reshape(-1, 2)
+    finite = np.isfinite(yl).all(-1) & np.isfinite(yr).all(-1)
+    out = np.full((len(yl), 3), np.nan)
+    if finite.any():
+        rows = []
+        for cam, y in ((left, undistort(left, yl[finite])), (right, undistort(right, yr[finite]))):
+            P = np.asarray(cam.K, np.float64) @ np.linalg.inv(
+                np.asarray(cam.T_world_cam, np.float64))[:3]
+            rows += [y[:, :1] * P[2] - P[0], y[:, 1:] * P[2] - P[1]]
+        A = np.stack(rows, axis=1)  # (n, 4, 4): A X = 0 for homogeneous X
+        X = np.linalg.svd(A)[2][:, -1]
+        out[finite] = X[:, :3] / X[:, 3:]
+    return out.reshape(*lead, 3)
+
+
 def epipolar_distance(F_right_left: np.ndarray, y_left: np.ndarray, y_right: np.ndarray
                       ) -> np.ndarray:
     """Symmetric epipolar distance (pixels): the mean of the right point's distance from the

@@ -49,3 +49,54 @@ def test_summarise_reports_per_view_and_all_views_acc() -> None:
     table = evaluate.report_table([rec])
     assert "Acc, all views" in table.splitlines()[0]
     assert "| 50.0% ± 0.0 | 25.0% ± 0.0 |" in table
+
+
+def test_point_misses_are_the_picks_3d_distances_and_where_they_would_meet() -> None:
+    from covgs_perception.learn.stereo import CameraModel
+    from covgs_shared.messages import Truth
+    from covgs_shared.task import ConstraintSpec
+
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    c, s = np.cos(0.6), np.sin(0.6)
+    T_right = np.eye(4)
+    T_right[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+    T_right[:3, 3] = [0.8, 0.05, 0.3]
+    left, right = CameraModel(K, np.eye(4)), CameraModel(K, T_right)
+
+    def project(cam: CameraModel, p: np.ndarray) -> np.ndarray:
+        q = np.linalg.inv(cam.T_world_cam) @ np.append(p, 1.0)
+        y = K @ q[:3]
+        return y[:2] / y[2]
+
+    face, top = np.array([0.05, 0.0, 2.0]), np.array([0.0, 0.1, 2.1])
+    truth = Truth(points_world={"hammer.face_center": face, "nail.top": top}, points_px={})
+    spec = ConstraintSpec("point_to_point", "hammer.face_center", "nail.top")
+    a, b = np.array([0.006, 0.0, 0.008]), np.array([0.0, 0.012, 0.0])  # 10 mm, 12 mm
+    cams = {"left": left, "right": right}
+    px = {n: np.stack([project(cam, face + a), project(cam, top + b)]) for n, cam in cams.items()}
+    tool, target, meet = evaluate.point_misses_mm(spec, left, right, px["left"], px["right"],
+                                                  truth)
+    assert tool == pytest.approx(10.0, abs=1e-6)
+    assert target == pytest.approx(12.0, abs=1e-6)
+    assert meet == pytest.approx(1e3 * np.linalg.norm(a - b), abs=1e-6)  # 15.6 mm
+    # misses in the same direction cancel: the picks meet where the truth points do
+    px = {n: np.stack([project(cam, face + a), project(cam, top + a)]) for n, cam in cams.items()}
+    assert evaluate.point_misses_mm(spec, left, right, px["left"], px["right"], truth)[2] == \
+        pytest.approx(0.0, abs=1e-6)
+    nan = np.full((2, 2), np.nan)
+    assert all(np.isnan(evaluate.point_misses_mm(spec, left, right, nan, px["right"], truth)))
+
+
+def test_summarise_gives_the_median_misses_where_there_are_any() -> None:
+    pp = evaluate.VideoResult("covgs", "B", "point_to_point", "eval-B#0/left",
+                              correct=[True] * 3, norms=[1.0, 2.0, 3.0],
+                              miss=[(4.0, 10.0, 6.0), (6.0, 20.0, 8.0),
+                                    (float("nan"),) * 3])
+    other = evaluate.VideoResult("covgs", "B", "point_to_point", "eval-B#0/right",
+                                 correct=[True] * 3, norms=[1.0, 2.0, 3.0])
+    (rec,) = evaluate.summarise([pp, other])
+    assert (rec["miss_tool_mm"], rec["miss_target_mm"], rec["miss_meet_mm"]) == (5.0, 15.0, 7.0)
+    assert "| 5.0 / 15.0 / 7.0 mm |" in evaluate.report_table([rec])
+    (line,) = evaluate.summarise([_view("eval-C#0/left", [True])])
+    assert "miss_meet_mm" not in line
+    assert evaluate.report_table([line]).endswith("|  |")

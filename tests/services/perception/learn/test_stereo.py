@@ -10,6 +10,7 @@ from covgs_perception.learn.stereo import (
     fundamental,
     joint_pick,
     pair_distance,
+    triangulate,
     undistort,
 )
 
@@ -91,3 +92,21 @@ def test_undistort_leaves_an_undistorted_cameras_points_and_moves_a_distorted_on
     moved = undistort(CameraModel(K, np.eye(4), np.array([-0.3, 0.1, 0.0, 0.0, 0.0])), y)
     np.testing.assert_allclose(moved[1], y[1], atol=1e-6)  # the centre stays
     assert float(np.linalg.norm(moved[0] - y[0])) > 5.0  # barrel distortion undone at the rim
+
+
+def test_triangulate_recovers_the_world_point_both_views_project():
+    c, s = np.cos(0.6), np.sin(0.6)
+    R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    left, right = CameraModel(K, np.eye(4)), CameraModel(K, _pose(R, [0.8, 0.05, 0.3]))
+    X = np.array([[0.0, 0.0, 2.0], [0.1, -0.15, 1.6], [-0.2, 0.1, 2.4]])
+    y_l = np.stack([_project(left, p) for p in X])
+    y_r = np.stack([_project(right, p) for p in X])
+    np.testing.assert_allclose(triangulate(left, right, y_l, y_r), X, atol=1e-9)
+    # leading dimensions are kept
+    assert triangulate(left, right, y_l[None], y_r[None]).shape == (1, 3, 3)
+    # 3 px off in one view at 2 m (f = 500 px) moves the point by about 3 px's footprint
+    off = np.linalg.norm(triangulate(left, right, y_l[:1] + [3.0, 0.0], y_r[:1])[0] - X[0])
+    assert 0.002 < off < 0.03
+    assert np.isnan(triangulate(left, right, np.full((1, 2), np.nan), y_r[:1])).all()
+    with pytest.raises(ValueError, match="one shape"):
+        triangulate(left, right, np.zeros((2, 2)), np.zeros((3, 2)))
