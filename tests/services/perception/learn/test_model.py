@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -459,18 +460,27 @@ def test_line_snap_turns_the_chosen_tool_line_to_the_edges_and_nothing_else() ->
         _model(False).set_run_time(line_snap_window=90)
 
 
-def test_target_snap_turns_the_target_line_once_per_choice() -> None:
+def _first_frame_selector() -> tuple[np.ndarray, np.ndarray, Any]:
+    """A synthetic frame, its grey image, and ``select(model, gray=None)``: the model's
+    choice on the frame, with ``gray`` the image the refinements read (what the camera sees
+    now, the features as they were)."""
     import cv2
-    from covgs_perception.learn import edges
 
     img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
-    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
     def select(m: TaskModel, gray: np.ndarray | None = None) -> list:
         feats = m.features(img, "cam0", 1.0)
         if gray is not None:
-            feats.gray = gray  # what the camera sees now, the features as they were
+            feats.gray = gray
         return m.select_features(feats, "cam0", top_p=3)
+
+    return img, cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), select
+
+
+def test_target_snap_turns_the_target_line_once_per_choice() -> None:
+    from covgs_perception.learn import edges
+
+    img, gray, select = _first_frame_selector()
 
     def ends(px: np.ndarray) -> set:
         return {tuple(np.round(p, 6)) for p in px}
@@ -504,17 +514,9 @@ def test_target_snap_turns_the_target_line_once_per_choice() -> None:
 
 
 def test_target_centre_moves_the_target_point_once_per_choice() -> None:
-    import cv2
     from covgs_perception.learn import blobs
 
-    img = np.ascontiguousarray(next(iter(SynthDataset("A", 1).frames(0))).images["cam0"])
-    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-
-    def select(m: TaskModel, gray: np.ndarray | None = None) -> list:
-        feats = m.features(img, "cam0", 1.0)
-        if gray is not None:
-            feats.gray = gray
-        return m.select_features(feats, "cam0", top_p=3)
+    img, gray, select = _first_frame_selector()
 
     plain = _model(False, stick=0.0)
     assert plain.cfg.target_centre == 0.0
