@@ -145,6 +145,7 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
         Ks = {c.name: np.asarray(c.K, np.float64) for c in od.ds.cameras}
         calib = {c.name: CameraModel(Ks[c.name], np.asarray(c.T_world_cam, np.float64))
                  for c in od.ds.cameras if c.T_world_cam is not None}
+        pair = _stereo_pair(sorted(Ks), calib)
         for ep in od.ds.episodes:
             hammer = str(ep.hammer)
             cams = sorted(Ks)
@@ -183,25 +184,36 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
                                            if np.isfinite(px).all() else float("nan"))
                         r = res[("covgs", cam, c.kind)]
                         r.z0.append(float(s.z[0, 0]) if len(s.inst) else float("nan"))
-                if len(cams) == 2 and all(cam in calib for cam in cams):
-                    for (m, i), by_cam in frame_px.items():
-                        c = model.task.constraints[i]
-                        if c.kind == "point_to_point":
-                            res[(m, cams[0], c.kind)].miss.append(point_misses_mm(
-                                c, calib[cams[0]], calib[cams[1]], by_cam[cams[0]],
-                                by_cam[cams[1]], fr.truth))
                     if (keep_frames and hammer not in examples and cam == cams[0]
                             and fi == min(n_ep // 2, (max_frames or n_ep) - 1)):
                         examples[hammer] = {"image": img, "selections": [
                             (c.kind, s.pixels[0] if len(s.inst) else None,
                              bool(res[("covgs", cam, c.kind)].correct[-1]))
                             for c, s in zip(model.task.constraints, sels, strict=True)]}
+                if pair is not None:
+                    for (m, i), by_cam in frame_px.items():
+                        c = model.task.constraints[i]
+                        if c.kind == "point_to_point":
+                            res[(m, cams[0], c.kind)].miss.append(point_misses_mm(
+                                c, *pair, by_cam[cams[0]], by_cam[cams[1]], fr.truth))
             per_video += list(res.values())
             names.append(f"{od.name}#{ep.index}")
             if log:
                 log(f"evaluated {od.name} episode {ep.index} ({hammer})")
     return {"results": summarise(per_video), "videos": names, "examples": examples,
             "per_video": per_video}
+
+
+def _stereo_pair(cams: list[str], calib: dict[str, CameraModel]
+                 ) -> tuple[CameraModel, CameraModel] | None:
+    """The two views to triangulate from, or None: not two calibrated cameras, or two at one
+    place (no baseline, as the synthetic test datasets have)."""
+    if len(cams) != 2 or not all(c in calib for c in cams):
+        return None
+    left, right = calib[cams[0]], calib[cams[1]]
+    baseline = np.linalg.norm(np.asarray(left.T_world_cam)[:3, 3]
+                              - np.asarray(right.T_world_cam)[:3, 3])
+    return (left, right) if baseline > 1e-6 else None
 
 
 def point_misses_mm(spec: ConstraintSpec, left: CameraModel, right: CameraModel,

@@ -100,3 +100,32 @@ def test_summarise_gives_the_median_misses_where_there_are_any() -> None:
     (line,) = evaluate.summarise([_view("eval-C#0/left", [True])])
     assert "miss_meet_mm" not in line
     assert evaluate.report_table([line]).endswith("|  |")
+
+
+def test_evaluation_keeps_a_frame_per_hammer_and_triangulates_only_two_placed_views() -> None:
+    import dataclasses
+
+    import torch
+    from covgs_perception.learn.model import ModelConfig, TaskModel, build_functions
+    from covgs_shared.task import load_task
+    from synth import SynthDataset
+
+    task = load_task("hammering")
+    cfg = ModelConfig(run_keypoints=60, stick=0.0, vote=0.0, stereo=0.0)  # views at one place
+    torch.manual_seed(0)
+    model = TaskModel(task, cfg, build_functions(task, cfg))
+
+    def run(ds: SynthDataset) -> dict:
+        ev = evaluate.evaluate_selection(model, [ds], max_frames=6)
+        assert set(ev["examples"]) == {"A"}  # the report's picture of the hammer
+        return {(r["method"], r["constraint"]): r for r in ev["results"]}
+
+    same_place = run(SynthDataset("A", 1, length=8, cameras=2))
+    assert not any("miss_meet_mm" in r for r in same_place.values())  # no baseline
+    placed = SynthDataset("A", 1, length=8, cameras=2)
+    T = np.eye(4)
+    T[0, 3] = 0.3
+    placed.cameras[1] = dataclasses.replace(placed.cameras[1], T_world_cam=T)
+    recs = run(placed)
+    assert np.isfinite(recs[("covgs", "point_to_point")]["miss_meet_mm"])
+    assert "miss_meet_mm" not in recs[("covgs", "line_to_line")]
