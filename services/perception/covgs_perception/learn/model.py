@@ -664,17 +664,14 @@ class TaskModel:
                 self.cfg.line_snap * _px_scale(feats), self.cfg.line_snap_window,
                 self.cfg.line_snap_keep)
             px = graphs.orient_lines(px, c.kind)  # a turned line may now point up the image
-        if self.cfg.target_snap > 0 and c.kind == "line_to_line" and feats.gray is not None:
+        refine = {"line_to_line": self.cfg.target_snap,
+                  "point_to_point": self.cfg.target_centre}.get(c.kind, 0.0)
+        if refine > 0 and feats.gray is not None:
             target = list(groups[1])
             px = px.copy()
             px[0, target] = self._target_refined(feats.gray, _px_scale(feats), v.camera, ci,
                                                  px[0, target])
-            px = graphs.orient_lines(px, c.kind)
-        if self.cfg.target_centre > 0 and c.kind == "point_to_point" and feats.gray is not None:
-            target = list(groups[1])
-            px = px.copy()
-            px[0, target] = self._target_refined(feats.gray, _px_scale(feats), v.camera, ci,
-                                                 px[0, target])
+            px = graphs.orient_lines(px, c.kind)  # a turned line may now point up the image
         if c.kind == "point_to_point" and v.tool_point is None:
             v.tool_point = px[0, groups[0][0]]
         v.out.append(Selection(c, v.camera, inst, px, r.probs[top].numpy().astype(np.float64),
