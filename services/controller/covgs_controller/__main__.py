@@ -10,7 +10,12 @@ import threading
 from covgs_shared.bus import SessionArgs, add_session_args
 from covgs_shared.procs import StopSignal
 
-from covgs_controller.scaling import parse_scales
+from covgs_controller.scaling import (
+    DEFAULT_BEST_WEIGHTS,
+    format_forms,
+    parse_scales,
+    parse_weights,
+)
 from covgs_controller.service import ERROR_SOURCES, ControllerOptions, ControllerService
 from covgs_controller.uvs import UVSConfig
 
@@ -81,10 +86,19 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         "until the next episode) instead of servoing on")
     p.add_argument("--budget", type=float, default=d.budget,
                    help="episode budget (s of observation stamps): once spent, go back to the "
-                        "joints where the median |E| over --best-window servo frames was least "
-                        "and settle there (SETTLED; 0: off)")
+                        "joints where the median |w * E| (--best-weights) over --best-window "
+                        "servo frames was least and settle there (SETTLED; 0: off)")
     p.add_argument("--best-window", type=int, default=d.best_window,
-                   help="consecutive servo frames whose median |E| --budget minimises")
+                   help="consecutive servo frames whose median |w * E| --budget minimises")
+    p.add_argument("--best-weights", type=parse_weights,
+                   default=format_forms(DEFAULT_BEST_WEIGHTS),
+                   help="per-form weights of the error's components in --budget's merit (a "
+                        "form not named counts 1); parallel=0: the return goes back to where "
+                        "the other forms' error was least; parallel=1: to where |E| was")
+    p.add_argument("--progress-merit", action=argparse.BooleanOptionalAction,
+                   default=d.progress_merit,
+                   help="the re-probe tests (stall, growth, the backtrack) read the merit of "
+                        "--best-weights instead of |E|")
     p.add_argument("--deadband-k", type=float, default=d.deadband_k,
                    help="each error component is shrunk towards zero by this many robust standard "
                         "deviations of its recent innovations, for the law, the progress tests "
@@ -103,6 +117,24 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return p
 
 
+def build_options(ns: argparse.Namespace) -> ControllerOptions:
+    """The service's options from the parsed flags; ValueError names a bad field."""
+    cfg = UVSConfig(gain=ns.gain, tolerance=ns.tolerance, converge_frames=ns.converge_frames,
+                    probe_delta=ns.probe_delta, reprobe_delta=ns.reprobe_delta,
+                    broyden_alpha=ns.broyden_alpha,
+                    cond_max=ns.cond_max, max_step=ns.max_step, max_velocity=ns.max_velocity,
+                    null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
+                    gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,
+                    backtrack=ns.backtrack, trust_ref=ns.trust_ref,
+                    secant_skips_jumps=ns.secant_skips_jumps, settle_share=ns.settle_share,
+                    quiet_share=ns.quiet_share, quiet_stop=ns.quiet_stop,
+                    deadband_k=ns.deadband_k, budget=ns.budget,
+                    best_window=ns.best_window, progress_merit=ns.progress_merit)
+    return ControllerOptions(errors=ns.errors, uvs=cfg, deadline=ns.deadline, ttl=ns.ttl,
+                             joints=ns.joints, scales=ns.scale, best_weights=ns.best_weights,
+                             default_focal=ns.focal, describe_timeout=ns.describe_timeout)
+
+
 def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--oracle-service" in argv:
@@ -113,24 +145,11 @@ def main(argv: list[str] | None = None, prog: str = "covgs controller") -> int:
     logging.basicConfig(level=logging.DEBUG if ns.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
-        cfg = UVSConfig(gain=ns.gain, tolerance=ns.tolerance, converge_frames=ns.converge_frames,
-                        probe_delta=ns.probe_delta, reprobe_delta=ns.reprobe_delta,
-                        broyden_alpha=ns.broyden_alpha,
-                        cond_max=ns.cond_max, max_step=ns.max_step, max_velocity=ns.max_velocity,
-                        null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
-                        gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,
-                        backtrack=ns.backtrack, trust_ref=ns.trust_ref,
-                        secant_skips_jumps=ns.secant_skips_jumps, settle_share=ns.settle_share,
-                        quiet_share=ns.quiet_share, quiet_stop=ns.quiet_stop,
-                        deadband_k=ns.deadband_k, budget=ns.budget,
-                        best_window=ns.best_window)
+        opts = build_options(ns)
     except ValueError as exc:  # the field's flag is its name with dashes
         name = str(exc).split()[0]
         print(f"{prog}: --{name.replace('_', '-')}{str(exc)[len(name):]}", file=sys.stderr)
         return 2
-    opts = ControllerOptions(errors=ns.errors, uvs=cfg, deadline=ns.deadline, ttl=ns.ttl,
-                             joints=ns.joints, scales=ns.scale, default_focal=ns.focal,
-                             describe_timeout=ns.describe_timeout)
     svc = ControllerService(SessionArgs.from_namespace(ns), opts, instance=ns.instance)
     stop = threading.Event()
     StopSignal(stop.set)

@@ -16,13 +16,24 @@ never spends the budget, and keeps its recorded end. On
 session 21's 40 Table III trials it predicted each live run with the budget to 3.3 mm and
 every success and failure (controller README).
 
-Input: ``covgs eval trials --json`` files (``--budget 0``, or from before session 25).
+With ``--best-weights`` (the controller's flag) the window's merit is ``|w * E|`` instead of
+``|E|``, worked out from the record's per-constraint errors (``selection_series[kind].error``,
+the root sum of squares of a kind's blocks over the cameras, in pixels or sines)::
+
+    |w * E|^2 = |E|^2 + sum_kind (w_form^2 - 1) (error_kind / divisor_form)^2
+
+with the divisor the controller's (``--focal`` for pixels, 1 for sines); a line-to-line
+kind is taken as the ``parallel`` form. The merit changes nothing before the budget is
+spent, so a record made with a budget of S0 s replays any budget up to S0.
+
+Input: ``covgs eval trials --json`` files.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +42,12 @@ from typing import Any
 import numpy as np
 
 from covgs_controller.metrics import TrialErrors
+from covgs_controller.scaling import (
+    DEFAULT_BEST_WEIGHTS,
+    DEFAULT_FOCAL_PX,
+    format_forms,
+    parse_weights,
+)
 
 #: phases in which the controller's servo step runs (and tracks the window)
 SERVO_PHASES = ("SERVO", "CONVERGED")
@@ -73,20 +90,57 @@ def best_window_frame(norms: list[float | None], phases: list[str | None], windo
     return None if best_i is None else best_i - window // 2
 
 
+def merit_series(d: dict[str, Any], weights: dict[str, float] | None = None,
+                 focal: float = DEFAULT_FOCAL_PX) -> list[float | None]:
+    """The budget's merit ``|w * E|`` per frame of one record of ``details`` (see the module
+    doc); ``error_norms`` itself without weights. None where a weighted kind has no error."""
+    norms: list[float | None] = d["error_norms"]
+    if not weights or all(w == 1.0 for w in weights.values()):
+        return norms
+    series = d.get("selection_series")
+    if not series:
+        raise ValueError(f"trial {d.get('trial')}: the record has no selection_series to weigh")
+    terms = []  # (w^2 - 1, the kind's error per frame, its divisor)
+    for kind, s in series.items():
+        form = "parallel" if kind == "line_to_line" else kind
+        w = float(weights.get(form, 1.0))
+        if w != 1.0:
+            terms.append((w * w - 1.0, s["error"], 1.0 if form == "parallel" else focal))
+    out: list[float | None] = []
+    for i, n in enumerate(norms):
+        if n is None:
+            out.append(None)
+            continue
+        sq = float(n) ** 2
+        for dw, err, div in terms:
+            e = err[i] if i < len(err) else None
+            if e is None:
+                sq = math.nan
+                break
+            sq += dw * (float(e) / div) ** 2
+        out.append(None if math.isnan(sq) else math.sqrt(max(sq, 0.0)))
+    return out
+
+
 def replay_trial(d: dict[str, Any], budget: float, period: float, window: int,
-                 max_angle: float) -> Replayed:
-    """One record of ``details`` replayed with ``budget`` seconds (see the module doc)."""
+                 max_angle: float, weights: dict[str, float] | None = None,
+                 focal: float = DEFAULT_FOCAL_PX) -> Replayed:
+    """One record of ``details`` replayed with ``budget`` seconds and the merit's ``weights``
+    (see the module doc)."""
     truth = d.get("truth_series") or {}
     dist, ang = truth.get("distance_mm"), truth.get("angle_deg")
     if not dist or not ang:
         raise ValueError(f"trial {d.get('trial')}: the record has no truth_series")
     before = int(round(budget / period))
-    if d.get("phase") in STOPPED_PHASES and int(d.get("steps", len(d["error_norms"]))) < before:
+    # a controller out of explorations returns early, at a frame the record does not keep
+    gave_up = "gave up" in str(d.get("detail", ""))
+    if gave_up or (d.get("phase") in STOPPED_PHASES
+                   and int(d.get("steps", len(d["error_norms"]))) < before):
         return Replayed(trial=int(d["trial"]), recorded_success=bool(d["success"]),
                         recorded_distance_mm=1e3 * float(d["distance_m"]),
                         success=bool(d["success"]), distance_mm=1e3 * float(d["distance_m"]),
                         angle_deg=float(d["angle_deg"]), frame=None, ended_before=True)
-    j = best_window_frame(d["error_norms"], d["phases"], window, before)
+    j = best_window_frame(merit_series(d, weights, focal), d["phases"], window, before)
     # no window: the controller settles where the budget finds it
     k = min(before, len(dist) - 1) if j is None else j
     dk, ak = dist[k], ang[k]
@@ -103,9 +157,17 @@ def replay_trial(d: dict[str, Any], budget: float, period: float, window: int,
 def main(argv: list[str] | None = None, prog: str = "covgs eval budget-replay") -> int:
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("records", nargs="+", help="covgs eval trials --json files, without a budget")
+    p.add_argument("records", nargs="+",
+                   help="covgs eval trials --json files, without a budget or with one no "
+                        "earlier than --budget")
     p.add_argument("--budget", type=float, default=29.0, help="the controller's budget (s)")
     p.add_argument("--best-window", type=int, default=9, help="the controller's --best-window")
+    p.add_argument("--best-weights", type=parse_weights,
+                   default=format_forms(DEFAULT_BEST_WEIGHTS),
+                   help="the controller's --best-weights (its default; parallel=1: the merit "
+                        "|E| of the controller before session 37)")
+    p.add_argument("--focal", type=float, default=DEFAULT_FOCAL_PX,
+                   help="the pixel errors' divisor in the weighted merit (the controller's)")
     p.add_argument("--json", default=None, help="write the replayed trials here")
     ns = p.parse_args(sys.argv[1:] if argv is None else argv)
     if ns.budget <= 0:
@@ -117,12 +179,16 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval budget-replay") 
     for path in ns.records:
         data = json.loads(Path(path).read_text())
         cfg = data.get("config", {})
-        if cfg.get("budget"):
-            p.error(f"{path}: recorded with a budget ({cfg['budget']:g} s); replay needs one without")
+        if cfg.get("budget") and float(cfg["budget"]) < ns.budget - 1e-9:
+            p.error(f"{path}: recorded with a budget of {cfg['budget']:g} s; it replays "
+                    f"budgets up to that, not {ns.budget:g} s")
         period, max_angle = float(cfg.get("period", 0.1)), float(cfg.get("max_angle_deg", 10.0))
         for res in data["results"]:
-            rows = [replay_trial(d, ns.budget, period, ns.best_window, max_angle)
-                    for d in res["details"]]
+            try:
+                rows = [replay_trial(d, ns.budget, period, ns.best_window, max_angle,
+                                     ns.best_weights, ns.focal) for d in res["details"]]
+            except (KeyError, ValueError) as exc:
+                p.error(f"{path}: {exc}")
             was = sum(r.recorded_success for r in rows)
             now = sum(r.success for r in rows)
             total = [total[0] + len(rows), total[1] + was, total[2] + now]
@@ -134,11 +200,13 @@ def main(argv: list[str] | None = None, prog: str = "covgs eval budget-replay") 
                   f"lost {[r.trial for r in rows if r.recorded_success and not r.success]}")
             out.append({"record": str(path), "hammer": res["hammer"],
                         "trials": [r.__dict__ for r in rows]})
+    weights = format_forms(ns.best_weights) or "all 1"
     print(f"all: successes {total[1]} -> {total[2]} of {total[0]} (budget {ns.budget:g} s, "
-          f"window {ns.best_window})")
+          f"window {ns.best_window}, weights {weights})")
     if ns.json:
         Path(ns.json).write_text(json.dumps({"budget": ns.budget, "best_window": ns.best_window,
-                                             "results": out}, indent=2))
+                                             "best_weights": ns.best_weights, "results": out},
+                                            indent=2))
     return 0
 
 

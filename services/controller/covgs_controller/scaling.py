@@ -25,6 +25,9 @@ from covgs_shared.messages import ConstraintBlock, GeometricError
 
 DEFAULT_FOCAL_PX = 500.0
 FORMS = ("point_to_point", "point_to_line", "parallel", "collinear")
+#: the weights of the controller's budget merit by default (``--best-weights``): the parallel
+#: constraints' sines left out (session 37; the controller README)
+DEFAULT_BEST_WEIGHTS = {"parallel": 0.0}
 
 
 def block_form(block: ConstraintBlock) -> str:
@@ -34,19 +37,44 @@ def block_form(block: ConstraintBlock) -> str:
     return block.kind
 
 
-def parse_scales(text: str) -> dict[str, float]:
-    """``"point_to_point=500,parallel=1"`` -> {form: divisor}."""
+def parse_forms(text: str, what: str = "scale", allow_zero: bool = False) -> dict[str, float]:
+    """``"point_to_point=500,parallel=1"`` -> {form: value}; each value positive (or, with
+    ``allow_zero``, not negative). ``what`` names the values in the errors."""
     out: dict[str, float] = {}
     for item in filter(None, (p.strip() for p in text.split(","))):
         form, sep, value = item.partition("=")
         form = form.strip()
         if not sep or form not in FORMS:
-            raise ValueError(f"bad scale {item!r}: expected FORM=DIVISOR with FORM in {FORMS}")
+            raise ValueError(f"bad {what} {item!r}: expected FORM=VALUE with FORM in {FORMS}")
         v = float(value)
-        if not v > 0:
-            raise ValueError(f"scale of {form} must be positive")
+        if not (v >= 0 if allow_zero else v > 0):
+            raise ValueError(f"{what} of {form} must be {'>= 0' if allow_zero else 'positive'}")
         out[form] = v
     return out
+
+
+def parse_scales(text: str) -> dict[str, float]:
+    """``"point_to_point=500,parallel=1"`` -> {form: divisor}."""
+    return parse_forms(text, "scale")
+
+
+def parse_weights(text: str) -> dict[str, float]:
+    """``"parallel=0"`` -> {form: weight >= 0}."""
+    return parse_forms(text, "weight", allow_zero=True)
+
+
+def format_forms(values: Mapping[str, float]) -> str:
+    """{form: value} -> ``"form=value,..."`` (sorted), what :func:`parse_forms` reads."""
+    return ",".join(f"{k}={v:g}" for k, v in sorted(values.items()))
+
+
+def form_weights(msg: GeometricError, weights: Mapping[str, float]) -> np.ndarray:
+    """One weight per component of ``msg.error`` (m,): its block's form's ``weights[form]``,
+    1 for a form not named (and for every component of a message without blocks)."""
+    if not msg.blocks:
+        return np.ones(np.asarray(msg.error).reshape(-1).shape[0])
+    return np.concatenate([np.full(b.error.shape[0], float(weights.get(block_form(b), 1.0)))
+                           for b in msg.blocks])
 
 
 @dataclass

@@ -41,7 +41,7 @@ from covgs_shared.messages import (
     RobotDescription,
 )
 
-from covgs_controller.scaling import ErrorScaling
+from covgs_controller.scaling import DEFAULT_BEST_WEIGHTS, ErrorScaling, form_weights
 from covgs_controller.uvs import PHASE_IDLE, UVSConfig, UVSController
 
 log = logging.getLogger("covgs.controller")
@@ -58,6 +58,11 @@ class ControllerOptions:
     ttl: float = 0.25  # s, every command
     joints: list[int] | None = None  # controlled joint indices; None: all
     scales: dict[str, float] = field(default_factory=dict)
+    # per constraint form, how much its components count in the budget's merit (the median
+    # |w * E| whose least the return goes back to); a form not named counts 1. A learned
+    # line's sine jitters by as much as it is worth near the goal, and by |E| the return went
+    # where a line happened to fit rather than where the point was closest (README)
+    best_weights: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_BEST_WEIGHTS))
     default_focal: float = 500.0
     describe_timeout: float = 3.0
     joint_state_wait: float = 0.05  # s to wait for the joint state of an error's frame
@@ -252,7 +257,8 @@ class ControllerService:
             q = js.positions[self.idx]
             t = msg.image_stamp if msg.image_stamp > 0 else recv
             before = core.phase
-            qdot_c = core.step(e, q, t)
+            qdot_c = core.step(e, q, t, form_weights(msg, self.opts.best_weights)
+                               if self.opts.best_weights else None)
             if core.phase != before:  # the log then tells how a run went: why each re-probe
                 log.info("%s -> %s at frame %d (|E| %.3g): %s", before, core.phase,
                          msg.image_seq, core.error_norm, core.detail)

@@ -32,7 +32,8 @@ Output (``--json OUT``)::
       "final_angle_deg": {...}, "selection_right": {kind: share}, "details": [{"trial", "seed",
       "success", "phase", "steps", "sim_time", "wall_time", "distance_m", "radius_m",
       "angle_deg", "strike_angle_deg", "first_success_step", "success_frames", "detail", "kicks",
-      "error_norms", "phases", "selection_right", "selection_series", "truth_series"}, ...]},
+      "error_norms", "phases", "selection_right", "selection_series", "truth_series",
+      "explorations"}, ...]},
       ...]}
 
 ``error_norms[k]`` / ``phases[k]``: the controller's ``ControllerState.error_norm`` (the
@@ -52,6 +53,8 @@ a point part (its pixel distance to its truth point); absent where no frame had 
 every view. A line a few degrees off, or a point on the face but off its centre, passes the
 test of ``right``.
 ``truth_series``: per step as ``error_norms``, the judge's ``distance_mm`` and ``angle_deg``.
+``explorations``: ``[{"step", "why"}]``, each exploration's first step and the controller's
+reason (``initial Jacobian``, ``re-probe: error grew to ...``, ``re-probe: stalled at ...``).
 """
 
 from __future__ import annotations
@@ -432,6 +435,20 @@ def truth_series(judged: dict[int, TrialErrors], f0: int, last: int
     return out
 
 
+def exploration_starts(states: list[ControllerState], f0: int, last: int
+                       ) -> list[dict[str, Any]]:
+    """Each exploration that began on a frame ``f0..last``: ``{"step": k, "why": detail}``, k
+    steps after the reset, ``detail`` the controller's reason ("initial Jacobian", "re-probe:
+    stalled at ...", ...), from the states in the order they were published."""
+    out: list[dict[str, Any]] = []
+    before: str | None = None
+    for s in states:
+        if s.phase == "EXPLORE" and before != "EXPLORE" and f0 <= s.error_seq <= last:
+            out.append({"step": s.error_seq - f0, "why": s.detail})
+        before = s.phase
+    return out
+
+
 def selection_series(right: dict[int, dict[str, bool]], sizes: dict[int, dict[str, tuple[float, float]]],
                      f0: int, last: int, parts: dict[int, dict[str, tuple[bool, bool]]] | None = None,
                      misses: dict[int, dict[str, dict[str, float]]] | None = None
@@ -497,6 +514,8 @@ class TrialResult:
     selection_series: dict[str, dict[str, list[float | None]]] = field(default_factory=dict)
     # per step as error_norms: the judge's distance_mm and angle_deg (truth_series)
     truth_series: dict[str, list[float | None]] = field(default_factory=dict)
+    # each exploration's first step and the controller's reason (exploration_starts)
+    explorations: list[dict[str, Any]] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -677,6 +696,7 @@ class TrialRunner:
                 detail = final.detail if final is not None else (
                     "timeout" if time.monotonic() >= wall_limit else "sim time limit")
                 norms, phases = step_series(self.watch.states, f0, end.frame_id)
+                explorations = exploration_starts(self.watch.states, f0, end.frame_id)
                 right = self.watch.right
                 judged = [r for k, r in right.items() if f0 <= k <= end.frame_id]
                 kinds = sorted({kind for r in judged for kind in r})
@@ -697,7 +717,7 @@ class TrialRunner:
             first_success_step=first_ok, success_frames=len(met), detail=detail,
             kicks=self._kicks, error_norms=norms, phases=phases,
             selection_right=selection_right, selection_series=series,
-            truth_series=judged_series,
+            truth_series=judged_series, explorations=explorations,
         )
 
 

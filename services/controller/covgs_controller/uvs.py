@@ -67,17 +67,20 @@ deadband (``deadband_k``: each component shrunk towards zero by k robust standar
 of its recent innovations, :func:`shrink`, for the law, the progress tests and convergence),
 smaller probes for the re-probes (``reprobe_delta``), and no re-probe for a stall or a growth
 once |E| is under a share of where the episode began (``quiet_share``; with ``quiet_stop``
-such a stall settles, SETTLED, instead).
+such a stall settles, SETTLED, instead), and progress tests (stall, growth, backtrack) that
+read the budget's weighted merit ``|w * E|`` instead of |E| (``progress_merit``).
 
 5. Optionally (``budget``, seconds of the episode's observation stamps) the episode ends by
    going back to the joints ``q*`` where the error, smoothed, was least, and staying there
    (SETTLED, commands zero until the next episode; CONVERGED stays CONVERGED)::
 
-       q* = q_{k - W/2},  k = argmin_k median(||E_{k-W+1}||, ..., ||E_k||)
+       q* = q_{k - W/2},  k = argmin_k median(||w * E_{k-W+1}||, ..., ||w * E_k||)
 
    over windows of W = ``best_window`` consecutive servo frames, the measured errors (not the
-   gate's stand-ins). A learned error never reaches the tolerance; this returns the best
-   iterate, as a line search does, instead of wherever the time limit finds the arm.
+   gate's stand-ins), each component weighted by the caller's ``merit_weights`` w (all 1 by
+   default; the service gives them per constraint form). A learned error never reaches the
+   tolerance; this returns the best iterate, as a line search does, instead of wherever the
+   time limit finds the arm.
 
 The controller is driven by observations, never by a clock: :meth:`UVSController.step` takes
 one (error, joints, stamp) sample and returns one velocity command, so a lockstep plant gets
@@ -364,13 +367,17 @@ class UVSConfig:
     # nail as often as onto it (README). A real tolerance for an error whose floor is unknown
     quiet_stop: bool = False
     # an episode budget in seconds of observation stamps (frames x period without them): once
-    # spent, the arm goes back to the joints where the median |E| of best_window consecutive
-    # servo frames was least, and settles there (SETTLED, commands zero until the next
-    # episode). A learned error never reaches the tolerance, so without a budget a trial ends
-    # wherever its time limit finds the arm, often in a re-probe's swing; the best iterate is
-    # what a line search would return. 0: off
+    # spent, the arm goes back to the joints where the median |w * E| (step's merit_weights)
+    # of best_window consecutive servo frames was least, and settles there (SETTLED, commands
+    # zero until the next episode). A learned error never reaches the tolerance, so without a
+    # budget a trial ends wherever its time limit finds the arm, often in a re-probe's swing;
+    # the best iterate is what a line search would return. 0: off
     budget: float = 0.0
     best_window: int = 9
+    # the progress tests (stall, growth, the least |E| and the backtrack to it) read the
+    # merit |w * E| of step's merit_weights instead of |E|. A learned line's sine, 3 times the
+    # point's share of |E| at a re-probe, moved 4 times as much before it (README)
+    progress_merit: bool = False
     # a return is done when every joint is within finish_reach (rad) of its target, or after
     # finish_frames frames
     finish_reach: float = 0.005
@@ -525,6 +532,7 @@ class UVSController:
         self._best_median = math.inf
         self._q_best_median: np.ndarray | None = None
         self._finisher: Generator[np.ndarray, Obs, Obs] | None = None  # the return
+        self._merit_w: np.ndarray | None = None  # step's merit_weights, None: all 1
 
     @property
     def condition(self) -> float:
@@ -548,12 +556,27 @@ class UVSController:
         return self._period.value
 
     # -- the one entry point
-    def step(self, e: np.ndarray, q: np.ndarray, t: float | None = None) -> np.ndarray:
-        """One observation in, one velocity command (rad/s, (n,)) out."""
+    def step(self, e: np.ndarray, q: np.ndarray, t: float | None = None,
+             merit_weights: np.ndarray | None = None) -> np.ndarray:
+        """One observation in, one velocity command (rad/s, (n,)) out.
+
+        ``merit_weights`` (m,), >= 0: how much each component of ``e`` counts in the
+        budget's merit, the median ``|w * E|`` whose least the return goes back to (see
+        :attr:`UVSConfig.budget`); None: all 1. The law and the gate read ``e`` as it is,
+        and so do the progress tests unless :attr:`UVSConfig.progress_merit`."""
         e = np.asarray(e, dtype=np.float64).reshape(-1)
         q = np.asarray(q, dtype=np.float64).reshape(-1)
         if q.shape[0] != self.n:
             raise ValueError(f"expected {self.n} joint positions, got {q.shape[0]}")
+        if merit_weights is not None:
+            w = np.asarray(merit_weights, dtype=np.float64).reshape(-1)
+            if w.shape != e.shape or not np.all(w >= 0):
+                raise ValueError(f"merit_weights must be {e.shape[0]} values >= 0, got "
+                                 f"{w.shape[0]}: {w}")
+            # all zero would make every window equally good: the plain norm instead
+            self._merit_w = None if not np.any(w > 0) or np.all(w == 1.0) else w
+        else:
+            self._merit_w = None
         if t is not None:
             self._period.update(float(t))
         self.stats["steps"] += 1
@@ -594,7 +617,8 @@ class UVSController:
         if self._q_best_median is None:  # no servo window yet: nothing to go back to
             return self._settle(f"settled: {why}, before {self.cfg.best_window} servo frames")
         self._explorer = None
-        self.detail = (f"{why}: back to where the median |E| was least "
+        merit = "|E|" if self._merit_w is None else "|w * E|"
+        self.detail = (f"{why}: back to where the median {merit} was least "
                        f"({self._best_median:.3g})")
         self._finisher = self._move_to(self._q_best_median, obs, reach=self.cfg.finish_reach,
                                        frames=self.cfg.finish_frames)
@@ -681,7 +705,7 @@ class UVSController:
             e, q = yield np.zeros(self.n)
             samples.append(e)
         obs = (e, q)
-        still = float(np.linalg.norm(np.median(np.stack(samples), axis=0)))
+        still = float(np.linalg.norm(self._progress_w(np.median(np.stack(samples), axis=0))))
         if math.isnan(self._first_norm):
             self._first_norm = still
         if (start is not None and cfg.settle_share > 0 and still > cfg.backtrack * self._least
@@ -789,7 +813,9 @@ class UVSController:
         assert self.J is not None and self._J_good is not None
         raw_norm = self.error_norm
         raw = e
-        self._track_best_median(raw_norm, q)  # what was measured, not the gate's stand-ins
+        # what was measured, not the gate's stand-ins
+        merit = raw_norm if self._merit_w is None else float(np.linalg.norm(self._merit_w * e))
+        self._track_best_median(merit, q)
         e = self._gate(e, q)
         band = self._deadband(e.shape[0])  # zeros without the deadband
         if self._prev is not None:
@@ -823,9 +849,9 @@ class UVSController:
         self.gains = (trust_gains(np.stack(self._innovations), cfg.trust_ref)
                       if self._innovations else np.ones(e.shape[0]))
         ew = shrink(self.gains * e, band)  # what the law drives and the progress tests judge
-        norm = float(np.linalg.norm(ew))
+        norm = float(np.linalg.norm(self._progress_w(ew)))
         # ungated, for the backtrack
-        self._norm_w = float(np.linalg.norm(shrink(self.gains * raw, band)))
+        self._norm_w = float(np.linalg.norm(self._progress_w(shrink(self.gains * raw, band))))
         if cfg.deadband_k > 0:
             raw_norm = float(np.linalg.norm(shrink(raw, band)))
         self._best = min(self._best, norm)
@@ -841,7 +867,7 @@ class UVSController:
         probing_allowed = cfg.deadband_k <= 0 or self.phase != PHASE_CONVERGED
         # and an error within a band's width of the noise is as far as this error goes: its
         # stall is no sign of a wrong J, nor is its growth from a least of about zero
-        near_noise = cfg.deadband_k > 0 and norm <= float(np.linalg.norm(band))
+        near_noise = cfg.deadband_k > 0 and norm <= float(np.linalg.norm(self._progress_w(band)))
         quiet = self._quiet()
         if quiet and stalled and cfg.quiet_stop and norm > cfg.tolerance:
             return self._settle(f"settled: |E| {self._quarter_median(newest=True):.3g} under "
@@ -871,6 +897,13 @@ class UVSController:
                                 rcond=cfg.rcond, q=q, lower=self.lower, upper=self.upper,
                                 null_gain=cfg.null_gain, dt=self.period,
                                 margin=cfg.limit_margin, zone=cfg.limit_zone)
+
+    def _progress_w(self, e: np.ndarray) -> np.ndarray:
+        """``e`` as the progress tests read it: weighted by the merit's weights with
+        ``progress_merit``, as it is without."""
+        if not self.cfg.progress_merit or self._merit_w is None:
+            return e
+        return self._merit_w * e
 
     def _deadband(self, m: int) -> np.ndarray:
         """Per component (m,): ``deadband_k`` robust standard deviations of the recent

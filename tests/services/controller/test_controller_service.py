@@ -79,9 +79,10 @@ def test_a_spent_budget_is_published_as_settled_and_a_new_episode_starts_over(ro
                what=f"SETTLED ({procs.log('controller')[-800:]})")
     s = watch.last_state()
     # 6 s of the plant's stamps (0.05 s a frame, from 0): explored by frame 65, then servoing,
-    # then back to where the servo frames' median |E| was least
+    # then back to where the servo frames' median error was least, the parallel constraint's
+    # sine left out of it by default (--best-weights parallel=0)
     assert s is not None and s.detail.startswith("settled: budget"), s
-    assert "back to where the median |E| was least" in s.detail, s
+    assert "back to where the median |w * E| was least" in s.detail, s
     assert "CONVERGED" not in {x.phase for x in watch.states}
     assert watch.plant_stats()["error_norm"] > 0.004  # short of the tolerance
     cmd = watch.last_command()
@@ -169,6 +170,22 @@ def test_cli_help_lists_the_flags():
     for flag in ("--errors", "--gain", "--tolerance", "--deadline", "--ttl", "--joints",
                  "--probe-delta", "--broyden-alpha", "--connect"):
         assert flag in out.stdout
+
+
+def test_the_flags_make_the_options_the_service_runs_with():
+    from covgs_controller.__main__ import build_options, build_parser
+    from covgs_controller.service import ControllerOptions
+
+    parse = build_parser("t").parse_args
+    opts = build_options(parse(["--best-weights", "parallel=1", "--budget", "29"]))
+    assert opts.best_weights == {"parallel": 1.0} and opts.uvs.budget == 29.0
+    # the default leaves the lines' sines out of the merit, as the options' own default does
+    assert build_options(parse([])).best_weights == {"parallel": 0.0}
+    assert ControllerOptions().best_weights == {"parallel": 0.0}
+    with pytest.raises(SystemExit):  # argparse names the flag and its bad value
+        parse(["--best-weights", "parallel=-1"])
+    with pytest.raises(ValueError, match="best_window must be >= 1"):
+        build_options(parse(["--best-window", "0"]))
 
 
 def _moving(watch) -> bool:

@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 from covgs_controller.metrics import HammeringKeys, trial_errors
 from covgs_controller.oracle import FramePairs, check_mixed_kinds, mixed_error, oracle_error
-from covgs_controller.scaling import ErrorScaling, parse_scales
+from covgs_controller.scaling import (
+    ErrorScaling,
+    form_weights,
+    format_forms,
+    parse_scales,
+    parse_weights,
+)
 from covgs_shared.bus import open_session
 from covgs_shared.geometry import project
 from covgs_shared.messages import ConstraintBlock, GeometricError, Truth
@@ -114,6 +120,27 @@ def test_scaling_divides_pixels_by_the_focal_length_and_keeps_sines():
         parse_scales("pixels=3")
     with pytest.raises(ValueError):
         parse_scales("parallel=0")
+
+
+def test_form_weights_give_each_component_its_blocks_form_weight():
+    msg = GeometricError(task="t", error=np.zeros(5), image_seq=0, blocks=[
+        ConstraintBlock(name="pp", kind="point_to_point", camera="left",
+                        error=np.array([3.0, 4.0]), pixels=np.zeros((2, 2)), scores=np.ones(1)),
+        ConstraintBlock(name="ll", kind="line_to_line", camera="left",
+                        error=np.array([0.1]), pixels=np.zeros((4, 2)), scores=np.ones(1)),
+        ConstraintBlock(name="pp", kind="point_to_point", camera="right",
+                        error=np.array([1.0, 0.0]), pixels=np.zeros((2, 2)), scores=np.ones(1)),
+    ])
+    np.testing.assert_array_equal(form_weights(msg, parse_weights("parallel=0")),
+                                  [1.0, 1.0, 0.0, 1.0, 1.0])
+    np.testing.assert_array_equal(form_weights(msg, {"point_to_point": 0.5}),
+                                  [0.5, 0.5, 1.0, 0.5, 0.5])
+    bare = GeometricError(task="t", error=np.zeros(3), image_seq=0, blocks=[])
+    np.testing.assert_array_equal(form_weights(bare, {"parallel": 0.0}), [1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="weight of parallel must be >= 0"):
+        parse_weights("parallel=-1")
+    with pytest.raises(ValueError, match="bad weight 'lines=0'"):
+        parse_weights("lines=0")
 
 
 def test_trial_errors_distance_and_unoriented_angle():
@@ -304,3 +331,9 @@ def test_oracle_with_learned_kinds_answers_perceptions_errors(router, procs, wat
     finally:
         sub.undeclare()
         session.close()
+
+
+def test_form_values_read_back_what_they_print():
+    assert format_forms({"parallel": 0.0, "point_to_point": 0.5}) == "parallel=0,point_to_point=0.5"
+    assert parse_weights(format_forms({"parallel": 0.25})) == {"parallel": 0.25}
+    assert format_forms({}) == "" and parse_weights("") == {}

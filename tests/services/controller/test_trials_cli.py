@@ -174,6 +174,23 @@ def test_step_series_takes_the_first_state_of_each_frame():
     assert phases == ["EXPLORE", "HOLD", None, "SERVO"]
 
 
+def test_exploration_starts_keep_each_explorations_first_step_and_reason():
+    from covgs_controller.trials import exploration_starts
+    from covgs_shared.messages import ControllerState as S
+
+    states = [S(phase="EXPLORE", detail="initial Jacobian", error_seq=9),  # before the reset
+              S(phase="SERVO", error_seq=9),
+              S(phase="EXPLORE", detail="initial Jacobian", error_seq=10),
+              S(phase="EXPLORE", detail="initial Jacobian", error_seq=10),  # a heartbeat
+              S(phase="EXPLORE", detail="initial Jacobian", error_seq=11),
+              S(phase="SERVO", detail="explored", error_seq=12),
+              S(phase="EXPLORE", detail="re-probe: stalled at 0.05", error_seq=15),
+              S(phase="SERVO", error_seq=16),
+              S(phase="EXPLORE", detail="re-probe: error grew to 0.3", error_seq=30)]  # after
+    assert exploration_starts(states, f0=10, last=20) == [
+        {"step": 0, "why": "initial Jacobian"}, {"step": 5, "why": "re-probe: stalled at 0.05"}]
+
+
 def test_baseline_methods_take_their_flags_from_method_arg(tmp_path):
     run = subprocess.run(covgs_cmd("eval", "trials", "--method", "replay", "--controller-arg=--gain=2"),
                          capture_output=True, text=True, timeout=60)

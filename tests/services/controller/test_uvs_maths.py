@@ -790,3 +790,71 @@ def test_the_budget_counts_from_the_earliest_stamp_when_the_first_reads_as_none(
             break
     assert ctrl.phase == "SETTLED" and ctrl.detail.startswith("settled: budget of 2 s"), ctrl.detail
     assert k == 41  # 2 s after the second frame (0.05 s)
+
+
+def _dip_run(weights: np.ndarray | None, seed: int) -> tuple[UVSController, float]:
+    """A clean plant of three components and a fourth, a learned line's sine, stuck at 1 but
+    at 0 for twelve servo frames early on (a selection that fitted by chance, the arm still
+    far off). 30 s of budget. -> (controller, the three components' true |A q| at the end)."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 0.5, (3, 7))
+    ctrl = UVSController(7, UVSConfig(budget=30.0))
+    q = rng.uniform(-1.0, 1.0, 7)
+    q /= np.linalg.norm(A @ q)
+    servo = 0
+    for k in range(400):
+        e = np.concatenate([A @ q, [0.0 if 5 <= servo < 17 else 1.0]])
+        q = q + ctrl.step(e, q, k * 0.1, weights) * 0.1
+        servo += ctrl.phase == "SERVO"
+    return ctrl, float(np.linalg.norm(A @ q))
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_merit_weights_send_the_return_to_where_the_weighted_components_were_least(seed):
+    plain, plain_truth = _dip_run(None, seed)
+    ctrl, truth = _dip_run(np.array([1.0, 1.0, 1.0, 0.0]), seed)
+    # by |E| the dip wins, a quarter of the way from the start; by the first three, the goal
+    assert plain.detail.startswith("settled: budget") and plain_truth > 0.2
+    assert ctrl.phase == "SETTLED" and "median |w * E| was least" in ctrl.detail, ctrl.detail
+    assert truth < 0.02
+    assert ctrl.best_median[0] < 0.01  # the merit itself: the fourth component left out
+
+
+def test_merit_weights_are_checked_and_all_zero_counts_as_none():
+    ctrl = UVSController(2, UVSConfig())
+    with pytest.raises(ValueError, match="merit_weights must be 3 values >= 0"):
+        ctrl.step(np.zeros(3), np.zeros(2), 0.0, np.ones(2))
+    with pytest.raises(ValueError, match="merit_weights"):
+        ctrl.step(np.zeros(3), np.zeros(2), 0.0, np.array([1.0, -1.0, 1.0]))
+    zero, zero_truth = _dip_run(np.zeros(4), 1)
+    plain, plain_truth = _dip_run(None, 1)
+    assert zero_truth == plain_truth and zero.best_median[0] == plain.best_median[0]
+    assert "median |E| was least" in zero.detail
+
+
+def _drifting_line_reprobes(progress_merit: bool, seed: int) -> list[str]:
+    """Three clean components and a fourth, a learned line's sine, that drifts off by 0.05 a
+    servo frame and snaps back every 12, whatever the arm does; the merit leaves it out.
+    -> why each exploration after the first began."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 0.5, (3, 7))
+    ctrl = UVSController(7, UVSConfig(progress_merit=progress_merit))
+    q = rng.uniform(-1.0, 1.0, 7)
+    q /= np.linalg.norm(A @ q)
+    whys, servo = [], 0
+    for k in range(300):
+        before = ctrl.phase
+        e = np.concatenate([A @ q + rng.normal(0.0, 0.001, 3), [0.05 * (servo % 12)]])
+        q = q + ctrl.step(e, q, k * 0.1, np.array([1.0, 1.0, 1.0, 0.0])) * 0.1
+        servo += ctrl.phase == "SERVO"
+        if ctrl.phase == "EXPLORE" and before not in ("IDLE", "EXPLORE"):
+            whys.append(ctrl.detail)
+    return whys
+
+
+@pytest.mark.parametrize("seed", [1, 3, 5])
+def test_with_progress_merit_a_drifting_left_out_component_makes_no_growth_reprobe(seed):
+    plain = _drifting_line_reprobes(False, seed)
+    assert sum("error grew" in w for w in plain) >= 2, plain
+    weighted = _drifting_line_reprobes(True, seed)
+    assert not any("error grew" in w for w in weighted), weighted
