@@ -130,7 +130,7 @@ class VideoResult:
 
 def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
                        max_frames: int | None = None, log: Any = None,
-                       keep_frames: bool = True) -> dict[str, Any]:
+                       keep_frames: bool = True, by_dataset: bool = False) -> dict[str, Any]:
     """Run the three methods over every (episode, camera) of the datasets ``videos``.
 
     Returns {"results": [...records...], "videos": [...], "examples": {...}} where examples hold,
@@ -200,7 +200,7 @@ def evaluate_selection(model: TaskModel, videos: list[Any], seed: int = 0,
             names.append(f"{od.name}#{ep.index}")
             if log:
                 log(f"evaluated {od.name} episode {ep.index} ({hammer})")
-    return {"results": summarise(per_video), "videos": names, "examples": examples,
+    return {"results": summarise(per_video, by_dataset), "videos": names, "examples": examples,
             "per_video": per_video}
 
 
@@ -253,12 +253,20 @@ def all_views_acc(views: list[VideoResult]) -> list[float]:
     return out
 
 
-def summarise(per_video: list[VideoResult]) -> list[dict[str, Any]]:
-    groups: dict[tuple[str, str, str], list[VideoResult]] = {}
+def dataset_of(video: str) -> str:
+    """The dataset's name in a ``VideoResult.video`` ("<dataset>#<episode>/<camera>")."""
+    return video.split("#", 1)[0]
+
+
+def summarise(per_video: list[VideoResult], by_dataset: bool = False) -> list[dict[str, Any]]:
+    """One record per (method, hammer, constraint), over every dataset given, or with
+    ``by_dataset`` per dataset too (a record's ``dataset``); ``datasets`` lists those pooled."""
+    groups: dict[tuple[str, str, str, str], list[VideoResult]] = {}
     for r in per_video:
-        groups.setdefault((r.method, r.hammer, r.constraint), []).append(r)
+        ds = dataset_of(r.video) if by_dataset else ""
+        groups.setdefault((r.method, r.hammer, r.constraint, ds), []).append(r)
     out = []
-    for (m, h, c), rs in sorted(groups.items()):
+    for (m, h, c, ds), rs in sorted(groups.items()):
         accs = [float(np.mean(r.correct)) for r in rs if r.correct]
         joint = all_views_acc(rs)
         cons = [conacc(r.norms) for r in rs if r.norms]
@@ -278,7 +286,8 @@ def summarise(per_video: list[VideoResult]) -> list[dict[str, Any]]:
             "conacc": float(np.mean(cons)) if cons else float("nan"),
             "conacc_std": float(np.std(cons)) if cons else float("nan"),
             "frames": int(sum(len(r.correct) for r in rs)), "videos": len(rs),
-            **extra,
+            "datasets": sorted({dataset_of(r.video) for r in rs}),
+            **({"dataset": ds} if by_dataset else {}), **extra,
         })
     return out
 
@@ -295,10 +304,12 @@ def report_table(results: list[dict[str, Any]]) -> str:
     rows = ["| hammer | constraint | method | Acc | Acc, all views | ConAcc | frames | paper Acc "
             "| 3-D miss: tool / target / meet |",
             "|---|---|---|---|---|---|---|---|---|"]
-    for r in sorted(results, key=lambda r: (r["hammer"], r["constraint"], r["method"])):
+    for r in sorted(results, key=lambda r: (r["hammer"], r.get("dataset", ""),
+                                            r["constraint"], r["method"])):
         paper = PAPER.get((r["hammer"], r["constraint"]))
+        hammer = f"{r['hammer']} ({r['dataset']})" if "dataset" in r else r["hammer"]
         rows.append(
-            f"| {r['hammer']} | {r['constraint']} | {r['method']} | "
+            f"| {hammer} | {r['constraint']} | {r['method']} | "
             f"{100 * r['acc']:.1f}% ± {100 * r['acc_std']:.1f} | {_all_views(r)} | "
             f"{r['conacc']:.2f} ± {r['conacc_std']:.2f} | {r['frames']} | "
             f"{'' if paper is None or r['method'] != 'covgs' else f'{100 * paper:.1f}%'} | "
@@ -389,6 +400,9 @@ def selection_main(argv: list[str] | None = None, prog: str = "covgs eval select
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a run-time setting of the model (repeat): run_nodes, run_line_nodes, "
                     "run_lines, run_instances, stick... (see ModelConfig)")
+    ap.add_argument("--by-dataset", action="store_true",
+                    help="a row per dataset and hammer (default: a hammer's videos pooled, "
+                    "whichever dataset they come from)")
     a = ap.parse_args(argv)
     import torch
 
@@ -408,7 +422,8 @@ def selection_main(argv: list[str] | None = None, prog: str = "covgs eval select
         return 2
     try:
         ev = evaluate_selection(model, list(a.videos), a.seed, a.max_frames,
-                                log=lambda s: print(s, file=sys.stderr))
+                                log=lambda s: print(s, file=sys.stderr),
+                                by_dataset=a.by_dataset)
     except ValueError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2

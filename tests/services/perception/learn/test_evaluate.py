@@ -87,6 +87,19 @@ def test_point_misses_are_the_picks_3d_distances_and_where_they_would_meet() -> 
     assert all(np.isnan(evaluate.point_misses_mm(spec, left, right, nan, px["right"], truth)))
 
 
+def test_summarise_pools_a_hammers_datasets_unless_asked_for_a_row_each() -> None:
+    views = [_view("eval-C#0/left", [True, True]), _view("eval-C#0/right", [True, True]),
+             _view("human-C#0/left", [False, False]), _view("human-C#0/right", [False, True])]
+    (pooled,) = evaluate.summarise(views)
+    assert pooled["datasets"] == ["eval-C", "human-C"] and "dataset" not in pooled
+    assert pooled["acc"] == pytest.approx(0.625) and pooled["videos"] == 4
+    rows = evaluate.summarise(views, by_dataset=True)
+    assert [(r["dataset"], r["acc"], r["videos"]) for r in rows] == [
+        ("eval-C", 1.0, 2), ("human-C", 0.25, 2)]
+    table = evaluate.report_table(rows).splitlines()
+    assert table[2].startswith("| C (eval-C) |") and table[3].startswith("| C (human-C) |")
+
+
 def test_summarise_gives_the_median_misses_where_there_are_any() -> None:
     pp = evaluate.VideoResult("covgs", "B", "point_to_point", "eval-B#0/left",
                               correct=[True] * 3, norms=[1.0, 2.0, 3.0],
