@@ -130,3 +130,18 @@ def test_train_over_rest_then_one_lockstep_trial_with_learned_errors(trainer: st
     # first frames (the arm at rest); not the trial's last frames, which may be a re-probe's
     servo = [n for n, p in zip(d["error_norms"], d["phases"], strict=True) if n is not None and p == "SERVO"]
     assert len(servo) >= 10 and statistics.median(servo[-10:]) < statistics.median(norms[:3]), why
+
+    # 4. the selection evaluation of that model, a row per dataset, on a few of its frames
+    sel = tmp_path / "selection.json"
+    ev = subprocess.run(covgs_cmd("eval", "selection", "--model", str(model), "--videos", str(demos),
+                                  "--max-frames", "6", "--threads", "1", "--by-dataset",
+                                  "--json", str(sel)),
+                        capture_output=True, text=True, timeout=120)
+    assert ev.returncode == 0, ev.stdout + ev.stderr
+    records = json.loads(sel.read_text())["results"]
+    assert {(r["method"], r["constraint"]) for r in records} == {
+        (m, c) for m in ("covgs", "random", "hand_tracking") for c in ("point_to_point", "line_to_line")}
+    # a dataset is named as it was given on the command line
+    assert all(r["hammer"] == "A" and r["dataset"] == str(demos) and r["datasets"] == [str(demos)]
+               and 0.0 <= r["acc"] <= 1.0 and r["frames"] > 0 for r in records), records
+    assert f"| A ({demos}) |" in ev.stdout and (tmp_path / "selection.md").exists()
