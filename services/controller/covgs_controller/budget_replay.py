@@ -132,10 +132,7 @@ def replay_trial(d: dict[str, Any], budget: float, period: float, window: int,
     if not dist or not ang:
         raise ValueError(f"trial {d.get('trial')}: the record has no truth_series")
     before = int(round(budget / period))
-    # a controller out of explorations returns early, at a frame the record does not keep
-    gave_up = "gave up" in str(d.get("detail", ""))
-    if gave_up or (d.get("phase") in STOPPED_PHASES
-                   and int(d.get("steps", len(d["error_norms"]))) < before):
+    if d.get("phase") in STOPPED_PHASES and int(d.get("steps", len(d["error_norms"]))) < before:
         return Replayed(trial=int(d["trial"]), recorded_success=bool(d["success"]),
                         recorded_distance_mm=1e3 * float(d["distance_m"]),
                         success=bool(d["success"]), distance_mm=1e3 * float(d["distance_m"]),
