@@ -47,6 +47,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--reprobe-delta", type=float, default=d.reprobe_delta,
                    help="exploratory joint motion of a re-probe (rad; 0: --probe-delta)")
     p.add_argument("--broyden-alpha", type=float, default=d.broyden_alpha, help="Broyden step size in (0, 1]")
+    p.add_argument("--rls-forget", type=float, default=d.rls_forget,
+                   help="update J by recursive least squares with this forgetting factor in "
+                        "(0, 1] instead of Broyden's rank-1 update (0: Broyden)")
+    p.add_argument("--rls-prior", type=float, default=d.rls_prior,
+                   help="with --rls-forget: the probed J's weight, as the squared length "
+                        "(rad^2) of one secant it is worth")
     p.add_argument("--cond-max", type=float, default=d.cond_max,
                    help="roll back Jacobian updates above this condition number")
     p.add_argument("--max-step", type=float, default=d.max_step,
@@ -121,7 +127,8 @@ def build_options(ns: argparse.Namespace) -> ControllerOptions:
     """The service's options from the parsed flags; ValueError names a bad field."""
     cfg = UVSConfig(gain=ns.gain, tolerance=ns.tolerance, converge_frames=ns.converge_frames,
                     probe_delta=ns.probe_delta, reprobe_delta=ns.reprobe_delta,
-                    broyden_alpha=ns.broyden_alpha,
+                    broyden_alpha=ns.broyden_alpha, rls_forget=ns.rls_forget,
+                    rls_prior=ns.rls_prior,
                     cond_max=ns.cond_max, max_step=ns.max_step, max_velocity=ns.max_velocity,
                     null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
                     gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,

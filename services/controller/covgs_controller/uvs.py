@@ -141,6 +141,45 @@ def broyden_update(J: np.ndarray, dq: np.ndarray, de: np.ndarray, alpha: float =
     return J + alpha * np.outer(de - J @ dq, dq) / denom
 
 
+def rls_update(J: np.ndarray, P: np.ndarray, dq: np.ndarray, de: np.ndarray, forget: float,
+               p_max: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
+    """One step of recursive least squares with exponential forgetting, for every row of J.
+
+    J is the least-squares fit of the secants seen so far, each weighted by ``forget^age``,
+    and of a prior (the probed J, with the information ``P^-1`` it was started with)::
+
+        k  = P dq / (forget + dq^T P dq)
+        J <- J + (dE - J dq) k^T
+        P <- (P - k dq^T P) / forget
+
+    Unlike Broyden's update (:func:`broyden_update`), which makes the newest secant hold
+    exactly, a secant counts by how much it adds to what is known along its ``dq``: a noisy
+    error's frame-to-frame jitter is averaged over the last ``1 / (1 - forget)`` frames or so
+    instead of being taken for a slope. The clip keeps the information along every direction
+    at least ``1 / p_max`` (the prior's, :attr:`UVSConfig.rls_prior`): servo steps move along
+    few directions, and forgetting alone would grow P without bound along the others, until
+    one step there is believed whole again.
+
+    Shapes: J (m, n), P (n, n) symmetric positive definite, dq (n,), de (m,) -> (J, P).
+    """
+    if not 0.0 < forget <= 1.0:
+        raise ValueError(f"forget must be in (0, 1], got {forget}")
+    dq = np.asarray(dq, dtype=np.float64)
+    de = np.asarray(de, dtype=np.float64)
+    if J.shape != (de.shape[0], dq.shape[0]) or P.shape != (dq.shape[0], dq.shape[0]):
+        raise ValueError(f"shapes: J {J.shape}, P {P.shape}, dq {dq.shape}, de {de.shape}")
+    Pd = P @ dq
+    k = Pd / (forget + float(dq @ Pd))
+    J_new = J + np.outer(de - J @ dq, k)
+    P_new = (P - np.outer(k, Pd)) / forget
+    P_new = 0.5 * (P_new + P_new.T)
+    if math.isfinite(p_max):
+        w, V = np.linalg.eigh(P_new)
+        if float(w[-1]) > p_max:
+            P_new = (V * np.minimum(w, p_max)) @ V.T
+    return J_new, P_new
+
+
 def condition_number(J: np.ndarray, rank: int | None = None) -> float:
     """``s_1 / s_r``: over the first ``rank`` singular values (default all min(m, n) of them);
     inf when that many are not there.
@@ -336,6 +375,14 @@ class UVSConfig:
     noise_factor: float = 3.0
     noise_floor: float = 1e-6
     broyden_alpha: float = 1.0
+    # the secants by recursive least squares with this forgetting factor instead of Broyden's
+    # rank-1 update (rls_update): each frame's secant is weighed against what the probes and
+    # the recent frames say, not believed whole. A learned line's sine jitters by 0.05-0.1 a
+    # frame while a servo step of 0.02 rad moves it by about as much (README). 0: Broyden
+    rls_forget: float = 0.0
+    # rad^2: how much the probed J counts, as the squared length of one secant it is worth
+    # (P = I / rls_prior after each exploration)
+    rls_prior: float = 0.01
     broyden_min_step: float = 1e-3  # rad; smaller motions carry more noise than slope
     cond_max: float = 5e4
     max_rollbacks: int = 3
@@ -423,6 +470,10 @@ class UVSConfig:
     def __post_init__(self) -> None:
         if not 0 < self.broyden_alpha <= 1:
             raise ValueError(f"broyden_alpha must be in (0, 1], got {self.broyden_alpha}")
+        if not 0 <= self.rls_forget <= 1:
+            raise ValueError(f"rls_forget must be in [0, 1] (0: Broyden), got {self.rls_forget}")
+        if self.rls_prior <= 0:
+            raise ValueError(f"rls_prior must be > 0, got {self.rls_prior}")
         if self.reprobe_delta < 0:
             raise ValueError(f"reprobe_delta must be >= 0, got {self.reprobe_delta}")
         for name in ("probe_frames", "noise_frames", "gate_window", "best_window",
@@ -498,6 +549,8 @@ class UVSController:
         self.detail = ""
         self.J: np.ndarray | None = None
         self._J_good: np.ndarray | None = None
+        self._P: np.ndarray | None = None  # rls_forget: the secants' inverse information
+        self._P_good: np.ndarray | None = None
         self.rank: int | None = None  # of the task, from the explored J
         self.m: int | None = None
         self.noise = 0.0
@@ -679,6 +732,9 @@ class UVSController:
             return self._settle(str(settled))
         self.J = J
         self._J_good = J.copy()
+        if self.cfg.rls_forget > 0:
+            self._P = np.eye(self.n) / self.cfg.rls_prior
+            self._P_good = self._P.copy()
         self.rank = task_rank(J, self.cfg.rcond)
         self._prev = None
         self._rollbacks = 0
@@ -831,18 +887,27 @@ class UVSController:
                 # not the slope: near the goal the steps are small and such secants wreck J
                 de = np.where(np.abs(self.J @ dq) < band, self.J @ dq, de)
             if float(np.linalg.norm(dq)) > cfg.broyden_min_step:
-                J_new = broyden_update(self.J, dq, de, cfg.broyden_alpha)
+                if cfg.rls_forget > 0:
+                    assert self._P is not None
+                    J_new, self._P = rls_update(self.J, self._P, dq, de, cfg.rls_forget,
+                                                1.0 / cfg.rls_prior)
+                else:
+                    J_new = broyden_update(self.J, dq, de, cfg.broyden_alpha)
                 c_new = condition_number(J_new, self.rank)
                 if c_new > cfg.cond_max and c_new > condition_number(self._J_good, self.rank):
                     self.stats["rollbacks"] += 1
                     self._rollbacks += 1
                     self.J = self._J_good.copy()
+                    if self._P_good is not None:
+                        self._P = self._P_good.copy()
                     if self._rollbacks > cfg.max_rollbacks:
                         return self._start_explore((e, q), f"re-probe: cond {c_new:.3g}")
                 else:
                     self.stats["broyden_updates"] += 1
                     self.J = J_new
                     self._J_good = J_new.copy()
+                    if self._P is not None:
+                        self._P_good = self._P.copy()
                     self._rollbacks = 0
         self._prev = (e, q)
 

@@ -186,6 +186,11 @@ def test_the_flags_make_the_options_the_service_runs_with():
         parse(["--best-weights", "parallel=-1"])
     with pytest.raises(ValueError, match="best_window must be >= 1"):
         build_options(parse(["--best-window", "0"]))
+    rls = build_options(parse(["--rls-forget", "0.95", "--rls-prior", "0.02"])).uvs
+    assert (rls.rls_forget, rls.rls_prior) == (0.95, 0.02)
+    assert build_options(parse([])).uvs.rls_forget == 0.0  # Broyden unless asked
+    with pytest.raises(ValueError, match="rls_forget"):
+        build_options(parse(["--rls-forget", "1.5"]))
 
 
 def _moving(watch) -> bool:

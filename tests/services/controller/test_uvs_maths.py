@@ -18,6 +18,7 @@ from covgs_controller.uvs import (
     limit_velocity,
     null_space_projector,
     numerical_jacobian,
+    rls_update,
     robust_sigma,
     shrink,
     task_rank,
@@ -175,6 +176,93 @@ def test_broyden_alpha_below_one_still_converges():
     ctrl = UVSController(7, UVSConfig(broyden_alpha=0.3))
     q, _ = run(ctrl, lambda q: A @ q - np.array([0.1, -0.2, 0.05]), np.zeros(7))
     assert ctrl.phase == "CONVERGED"
+
+
+def test_rls_without_forgetting_is_the_least_squares_fit_of_the_prior_and_the_secants():
+    rng = np.random.default_rng(7)
+    J0 = rng.normal(size=(3, 4))
+    prior = 0.01  # rad^2: the prior counts as sqrt(0.01) = 0.1 rad of secant along each axis
+    dqs, des = rng.normal(0.0, 0.05, (12, 4)), rng.normal(size=(12, 3))
+    J, P = J0.copy(), np.eye(4) / prior
+    for dq, de in zip(dqs, des, strict=True):
+        J, P = rls_update(J, P, dq, de, forget=1.0)
+    # argmin_J sum |J dq_i - de_i|^2 + prior |J - J0|^2, row by row, by hand
+    X = np.vstack([dqs, math.sqrt(prior) * np.eye(4)])
+    Y = np.vstack([des, math.sqrt(prior) * J0.T])
+    want = np.linalg.lstsq(X, Y, rcond=None)[0].T
+    np.testing.assert_allclose(J, want, atol=1e-9)
+    np.testing.assert_allclose(P, np.linalg.inv(X.T @ X), atol=1e-6)
+
+
+def test_rls_averages_the_jitter_that_broyden_takes_for_a_slope():
+    rng = np.random.default_rng(8)
+    A = rng.normal(0.0, 1.0, (2, 3))
+    J_rls, P = A + rng.normal(0.0, 0.3, A.shape), np.eye(3) / 0.01
+    J_broyden = J_rls.copy()
+    for _ in range(200):
+        dq = rng.normal(0.0, 0.02, 3)  # servo-sized steps, a learned line's jitter
+        de = A @ dq + rng.normal(0.0, 0.02, 2)
+        J_rls, P = rls_update(J_rls, P, dq, de, forget=0.95, p_max=100.0)
+        J_broyden = broyden_update(J_broyden, dq, de)
+    assert np.linalg.norm(J_rls - A) < 0.3 * np.linalg.norm(J_broyden - A)
+    assert np.linalg.norm(J_rls - A) < 0.5
+
+
+def test_rls_forgets_along_the_directions_it_moved_in_and_never_below_the_prior_elsewhere():
+    J, P = np.zeros((1, 2)), np.eye(2) / 0.01
+    for _ in range(500):  # steps along the first joint only
+        J, P = rls_update(J, P, np.array([0.2, 0.0]), np.array([0.4]), forget=0.9, p_max=100.0)
+    np.testing.assert_allclose(J, [[2.0, 0.0]], atol=1e-9)  # the slope, and nothing made up
+    assert np.all(np.linalg.eigvalsh(P) <= 100.0 + 1e-9)  # no wind-up along the second
+    # along the first, what the last ten frames or so say (0.4 rad^2 of secants), not more
+    assert 2.0 < P[0, 0] < 3.0
+    with pytest.raises(ValueError, match="forget"):
+        rls_update(J, P, np.ones(2), np.ones(1), forget=0.0)
+    with pytest.raises(ValueError, match="shapes"):
+        rls_update(J, P, np.ones(3), np.ones(1), forget=0.9)
+
+
+def _jittery_line_run(cfg: UVSConfig, seed: int) -> float:
+    """A nonlinear plant (6 errors, 7 joints) whose last two components jitter by N(0, 0.06)
+    in every frame once the arm moves (a learned line's sine), the others by N(0, 0.01),
+    for a 29-s episode with its budget. -> the true |E| where the budget returned the arm."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 0.5, (6, 7))
+    A[4:] *= 2.0
+    B = rng.normal(0.0, 0.5, (6, 7))
+
+    def f(q: np.ndarray) -> np.ndarray:
+        return A @ q + 0.3 * np.sin(B @ q)
+
+    ctrl = UVSController(7, cfg)
+    q = rng.uniform(-1.0, 1.0, 7)
+    q *= 1.5 / np.linalg.norm(A @ q)
+    for k in range(290):
+        noise = np.zeros(6)
+        if k >= cfg.noise_frames:
+            noise[:4] = rng.normal(0.0, 0.01, 4)
+            noise[4:] = rng.normal(0.0, 0.06, 2)
+        q = q + ctrl.step(f(q) + noise, q, k * 0.1) * 0.1
+    assert ctrl.phase == "SETTLED"
+    return float(np.linalg.norm(f(q)))
+
+
+def test_rls_secants_bring_a_jittery_plant_nearer_than_broyden():
+    broyden = [_jittery_line_run(UVSConfig(budget=28.5), s) for s in range(6)]
+    rls = [_jittery_line_run(UVSConfig(budget=28.5, rls_forget=0.95), s) for s in range(6)]
+    assert np.median(rls) < 0.3 * np.median(broyden), (rls, broyden)
+
+
+def test_rls_converges_on_a_clean_nonlinear_plant_far_from_the_probe_point():
+    q_goal = np.array([0.9, -0.6, 0.4, 0.2])
+
+    def f(q: np.ndarray) -> np.ndarray:
+        return smooth_map(q) - smooth_map(q_goal)
+
+    ctrl = UVSController(4, UVSConfig(tolerance=1e-3, rls_forget=0.9))
+    q, _ = run(ctrl, f, np.array([0.2, 0.1, 0.9, 0.6]))
+    assert ctrl.phase == "CONVERGED", ctrl.detail
+    assert np.linalg.norm(f(q)) < 1e-3
 
 
 def test_converged_needs_several_frames_and_has_hysteresis():
@@ -412,7 +500,8 @@ def test_jitter_in_every_frame_widens_the_gate_instead_of_being_gated():
 def test_the_config_refuses_settings_that_cannot_work_naming_the_field():
     for bad, name in ((dict(broyden_alpha=0.0), "broyden_alpha"), (dict(probe_frames=0), "probe_frames"),
                       (dict(gate_frames=-1), "gate_frames"), (dict(gate_rel=-0.5), "gate_rel"),
-                      (dict(budget=-1.0), "budget"), (dict(best_window=0), "best_window")):
+                      (dict(budget=-1.0), "budget"), (dict(best_window=0), "best_window"),
+                      (dict(rls_forget=1.5), "rls_forget"), (dict(rls_prior=0.0), "rls_prior")):
         with pytest.raises(ValueError, match=name):
             UVSConfig(**bad)
     assert UVSConfig(gate_frames=0, probe_frames=1).gate_frames == 0  # the gate off is fine
