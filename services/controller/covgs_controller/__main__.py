@@ -61,6 +61,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="joint speed limit (rad/s) when the robot's description gives none")
     p.add_argument("--null-gain", type=float, default=d.null_gain,
                    help="joint-limit avoidance gain in the null space")
+    p.add_argument("--max-explorations", type=int, default=d.max_explorations,
+                   help="explorations an episode may start (the first and its re-probes); "
+                        "then FAULT, or with --budget the return to the best iterate")
     p.add_argument("--probe-frames", type=int, default=d.probe_frames,
                    help="frames held at each probe point; their median is its error")
     p.add_argument("--gate-frames", type=int, default=d.gate_frames,
@@ -131,6 +134,7 @@ def build_options(ns: argparse.Namespace) -> ControllerOptions:
                     rls_prior=ns.rls_prior,
                     cond_max=ns.cond_max, max_step=ns.max_step, max_velocity=ns.max_velocity,
                     null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
+                    max_explorations=ns.max_explorations,
                     gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,
                     backtrack=ns.backtrack, trust_ref=ns.trust_ref,
                     secant_skips_jumps=ns.secant_skips_jumps, settle_share=ns.settle_share,

@@ -371,7 +371,10 @@ class UVSConfig:
     probe_reach: float = 0.25  # a probe target counts as reached within this fraction of d
     move_max_frames: int = 12
     noise_frames: int = 3
-    probe_frames: int = 3  # frames held at each probe point; their median is its error
+    # frames held at each probe point; their median is its error. 3 makes a probe robust to
+    # a selection that jumps for a frame; a learned selection of still images does not, and
+    # the holds took half of each exploration: 1 gave 17 -> 23 of 40 learned trials (README)
+    probe_frames: int = 1
     noise_factor: float = 3.0
     noise_floor: float = 1e-6
     broyden_alpha: float = 1.0
@@ -477,7 +480,7 @@ class UVSConfig:
         if self.reprobe_delta < 0:
             raise ValueError(f"reprobe_delta must be >= 0, got {self.reprobe_delta}")
         for name in ("probe_frames", "noise_frames", "gate_window", "best_window",
-                     "finish_frames"):
+                     "finish_frames", "max_explorations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("gate_frames", "gate_abs", "gate_rel", "gate_k", "backtrack", "trust_ref",

@@ -191,6 +191,11 @@ def test_the_flags_make_the_options_the_service_runs_with():
     assert build_options(parse([])).uvs.rls_forget == 0.0  # Broyden unless asked
     with pytest.raises(ValueError, match="rls_forget"):
         build_options(parse(["--rls-forget", "1.5"]))
+    probes = build_options(parse(["--probe-frames", "3", "--max-explorations", "8"])).uvs
+    assert (probes.probe_frames, probes.max_explorations) == (3, 8)
+    assert build_options(parse([])).uvs.probe_frames == 1  # session 38's default
+    with pytest.raises(ValueError, match="max_explorations must be >= 1"):
+        build_options(parse(["--max-explorations", "0"]))
 
 
 def _moving(watch) -> bool:

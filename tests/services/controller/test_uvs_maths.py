@@ -25,6 +25,11 @@ from covgs_controller.uvs import (
     trust_gains,
 )
 
+#: probe frames for the plants below whose error is noisy at rest too (a camera's sensor noise,
+#: unlike a learned selection of still images): there a probe's error is the median of 3
+#: frames, ``--probe-frames 3``, the setting for such a source (the default is 1; README)
+NOISY_AT_REST = 3
+
 
 def smooth_map(q: np.ndarray) -> np.ndarray:
     """A smooth nonlinear R^4 -> R^3 map with a known Jacobian."""
@@ -420,10 +425,10 @@ def _explored(cfg: UVSConfig, A: np.ndarray, jump_every: int) -> UVSController:
 
 def test_a_frame_that_jumps_while_probing_does_not_make_a_jacobian_column():
     A = np.random.default_rng(6).normal(0.0, 0.5, (4, 3))
-    ctrl = _explored(UVSConfig(), A, jump_every=5)
+    ctrl = _explored(UVSConfig(probe_frames=3), A, jump_every=5)
     assert ctrl.J is not None
     np.testing.assert_allclose(ctrl.J, A, atol=0.05)
-    # one frame per probe point, as before probe_frames: the jumps make columns of their own
+    # one frame per probe point (the default): the jumps make columns of their own
     single = _explored(UVSConfig(probe_frames=1), A, jump_every=5)
     assert single.J is not None and np.max(np.abs(single.J - A)) > 1.0
 
@@ -449,7 +454,7 @@ def _spiky_run(cfg: UVSConfig, rate: float, seed: int = 2) -> tuple[UVSControlle
 
 
 def test_servo_converges_through_frames_whose_error_jumped():
-    ctrl, true_norm, frames = _spiky_run(UVSConfig(), rate=0.1)
+    ctrl, true_norm, frames = _spiky_run(UVSConfig(probe_frames=3), rate=0.1)
     assert ctrl.phase == "CONVERGED", ctrl.detail
     assert true_norm < 2 * UVSConfig().tolerance
     assert ctrl.stats["gated"] > 0 and frames < 400
@@ -542,10 +547,13 @@ def _astray_run(cfg: UVSConfig) -> tuple[UVSController, np.ndarray, np.ndarray]:
 def test_a_reprobe_where_the_error_grew_starts_back_where_it_was_least():
     # (the sawtooth's drops are held and then believed; without their secants J learns the
     # wrong map too slowly to lead the arm astray, so they stay in here)
-    ctrl, q_least, q_probed = _astray_run(UVSConfig(secant_skips_jumps=False))
+    # (and its wrong pick's sawtooth runs on while the arm stands: probes of 3 frames)
+    ctrl, q_least, q_probed = _astray_run(UVSConfig(secant_skips_jumps=False,
+                                                    probe_frames=NOISY_AT_REST))
     assert ctrl.stats["backtracks"] == 1 and "back to where" in ctrl.detail
     assert np.max(np.abs(q_probed - q_least)) <= UVSConfig().probe_reach * UVSConfig().probe_delta
-    off, q_least_off, q_probed_off = _astray_run(UVSConfig(backtrack=0.0, secant_skips_jumps=False))
+    off, q_least_off, q_probed_off = _astray_run(UVSConfig(backtrack=0.0, secant_skips_jumps=False,
+                                                           probe_frames=NOISY_AT_REST))
     assert off.stats["backtracks"] == 0
     assert np.max(np.abs(q_probed_off - q_least_off)) > 0.1  # probed from where it went astray
 
@@ -746,7 +754,7 @@ def _reprobes_near_the_goal(quiet_share: float, seed: int) -> tuple[int, int]:
     under 0.3 of where it began, all re-probes)."""
     rng = np.random.default_rng(seed)
     A = rng.normal(0.0, 0.5, (4, 7))
-    cfg = UVSConfig(quiet_share=quiet_share)
+    cfg = UVSConfig(quiet_share=quiet_share, probe_frames=NOISY_AT_REST)
     ctrl = UVSController(7, cfg)
     q = rng.uniform(-1.0, 1.0, 7)
     q /= np.linalg.norm(A @ q)
@@ -776,7 +784,8 @@ def test_no_reprobe_once_the_error_is_down_to_a_share_of_where_it_began(seed):
 def test_a_stall_in_the_quiet_zone_settles_with_quiet_stop(seed):
     rng = np.random.default_rng(seed)
     A = rng.normal(0.0, 0.5, (4, 7))
-    ctrl = UVSController(7, UVSConfig(quiet_share=0.3, quiet_stop=True))
+    ctrl = UVSController(7, UVSConfig(quiet_share=0.3, quiet_stop=True,
+                                      probe_frames=NOISY_AT_REST))
     q = rng.uniform(-1.0, 1.0, 7)
     q /= np.linalg.norm(A @ q)
     for k in range(400):
@@ -812,7 +821,7 @@ def _budget_run(budget: float, seed: int) -> tuple[UVSController, list[float], n
     the three quiet components' true |A q| after each frame, the last q)."""
     rng = np.random.default_rng(seed)
     A = rng.normal(0.0, 0.5, (4, 7))
-    ctrl = UVSController(7, UVSConfig(budget=budget))
+    ctrl = UVSController(7, UVSConfig(budget=budget, probe_frames=NOISY_AT_REST))
     q = rng.uniform(-1.0, 1.0, 7)
     q /= np.linalg.norm(A @ q)
     truths = []
@@ -903,7 +912,10 @@ def test_merit_weights_send_the_return_to_where_the_weighted_components_were_lea
     plain, plain_truth = _dip_run(None, seed)
     ctrl, truth = _dip_run(np.array([1.0, 1.0, 1.0, 0.0]), seed)
     # by |E| the dip wins, a quarter of the way from the start; by the first three, the goal
-    assert plain.detail.startswith("settled: budget") and plain_truth > 0.2
+    # (the budget's return, or the same return once the stuck component's stalls have used
+    # up the explorations)
+    assert plain.detail.startswith("settled") and "median |E| was least" in plain.detail
+    assert plain_truth > 0.2
     assert ctrl.phase == "SETTLED" and "median |w * E| was least" in ctrl.detail, ctrl.detail
     assert truth < 0.02
     assert ctrl.best_median[0] < 0.01  # the merit itself: the fourth component left out
