@@ -68,7 +68,9 @@ of its recent innovations, :func:`shrink`, for the law, the progress tests and c
 smaller probes for the re-probes (``reprobe_delta``), and no re-probe for a stall or a growth
 once |E| is under a share of where the episode began (``quiet_share``; with ``quiet_stop``
 such a stall settles, SETTLED, instead), and progress tests (stall, growth, backtrack) that
-read the budget's weighted merit ``|w * E|`` instead of |E| (``progress_merit``).
+read the budget's weighted merit ``|w * E|`` instead of |E| (``progress_merit``), and the
+secants by recursive least squares with forgetting instead of Broyden's update
+(``rls_forget``, :func:`rls_update`).
 
 5. Optionally (``budget``, seconds of the episode's observation stamps) the episode ends by
    going back to the joints ``q*`` where the error, smoothed, was least, and staying there
@@ -373,7 +375,8 @@ class UVSConfig:
     noise_frames: int = 3
     # frames held at each probe point; their median is its error. 3 makes a probe robust to
     # a selection that jumps for a frame; a learned selection of still images does not, and
-    # the holds took half of each exploration: 1 gave 17 -> 23 of 40 learned trials (README)
+    # the holds took 42 of each exploration's 58 frames: 1 gave 18 -> 26 of 60 paired learned
+    # trials (README)
     probe_frames: int = 1
     noise_factor: float = 3.0
     noise_floor: float = 1e-6
