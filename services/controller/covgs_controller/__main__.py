@@ -17,7 +17,7 @@ from covgs_controller.scaling import (
     parse_weights,
 )
 from covgs_controller.service import ERROR_SOURCES, ControllerOptions, ControllerService
-from covgs_controller.uvs import UVSConfig
+from covgs_controller.uvs import PROBE_ORDERS, UVSConfig
 
 
 def _joints(text: str) -> list[int] | None:
@@ -64,6 +64,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--max-explorations", type=int, default=d.max_explorations,
                    help="explorations an episode may start (the first and its re-probes); "
                         "then FAULT, or with --budget the return to the best iterate")
+    p.add_argument("--probe-order", choices=PROBE_ORDERS, default=d.probe_order,
+                   help="sweep: the 2n probe points in one pass, J their least-squares fit; "
+                        "joint: joint by joint, q0 -> +d -> -d -> q0")
     p.add_argument("--probe-frames", type=int, default=d.probe_frames,
                    help="frames held at each probe point; their median is its error")
     p.add_argument("--gate-frames", type=int, default=d.gate_frames,
@@ -134,6 +137,7 @@ def build_options(ns: argparse.Namespace) -> ControllerOptions:
                     rls_prior=ns.rls_prior,
                     cond_max=ns.cond_max, max_step=ns.max_step, max_velocity=ns.max_velocity,
                     null_gain=ns.null_gain, period=ns.period, probe_frames=ns.probe_frames,
+                    probe_order=ns.probe_order,
                     max_explorations=ns.max_explorations,
                     gate_frames=ns.gate_frames, gate_abs=ns.gate_abs, gate_rel=ns.gate_rel,
                     backtrack=ns.backtrack, trust_ref=ns.trust_ref,

@@ -5,16 +5,21 @@ error ``E(q)`` (m,) (see :mod:`covgs_controller.scaling`). Nothing is calibrated
 controller estimates the image Jacobian ``J = dE/dq`` (m, n) from its own motions.
 
 1. Exploration (phase EXPLORE). Hold still for a few frames to measure the noise level
-   ``sigma = ||1.4826 MAD(E)||`` (:func:`robust_sigma`); then, for each joint j, move to
-   ``q0 + d e_j`` and ``q0 - d e_j`` (clipped to the joint limits), stand there for
-   ``probe_frames`` frames, and take the central difference of their median errors over the
-   *measured* joint positions, less what the joints probed before moved meanwhile::
+   ``sigma = ||1.4826 MAD(E)||`` (:func:`robust_sigma`); then visit the 2n probe points
+   ``q0 +- d e_j`` (clipped to the joint limits), stand at each for ``probe_frames`` frames,
+   and take J from their median errors over the *measured* joint positions.
+   ``probe_order="joint"`` (the default) goes q0 -> +d -> -d -> q0 joint by joint, each column
+   the central difference of its pair less what the joints probed before moved meanwhile::
 
        J[:, j] = (E+ - E- - sum_{k != j} J[:, k] (q+_k - q-_k)) / (q+_j - q-_j)
 
-   A probe whose change ``||E+ - E-||`` is below ``k * sqrt(2) * sigma`` is noise: it is
-   rejected and repeated with ``d`` doubled (up to a cap). A joint that never moves the error
-   measurably keeps a zero column.
+   ``"sweep"`` visits the points in the order +0, +1, -0, +2, -1, ..., -(n-1), a move of d
+   from each to the next with the joints moving at once (two frames a joint instead of four),
+   and fits ``E_i = c + J (q_i - q0)`` over them by least squares (:func:`fit_probes`; for
+   points exactly at ``q0 +- d e_j`` the same central differences). A joint whose change of
+   the error across its two probes is below ``k * sqrt(2) * sigma`` is noise: it is probed
+   again with ``d`` doubled (up to a cap). A joint that never moves the error measurably
+   keeps a zero column.
 2. Broyden rank-1 update on every frame (phase SERVO), with the secant of the last motion,
    after the innovation gate: a component of E further than
    ``gate_abs + gate_rel |J dq| + 3 sigma`` from the prediction ``E_prev + J dq`` is an outlier
@@ -108,6 +113,8 @@ PHASE_CONVERGED = "CONVERGED"
 PHASE_SETTLED = "SETTLED"
 PHASE_FAULT = "FAULT"
 
+PROBE_ORDERS = ("sweep", "joint")
+
 
 # ---------------------------------------------------------------------------- Jacobians
 
@@ -180,6 +187,25 @@ def rls_update(J: np.ndarray, P: np.ndarray, dq: np.ndarray, de: np.ndarray, for
         if float(w[-1]) > p_max:
             P_new = (V * np.minimum(w, p_max)) @ V.T
     return J_new, P_new
+
+
+def fit_probes(E: np.ndarray, dQ: np.ndarray) -> np.ndarray:
+    """The Jacobian of probe measurements by least squares: ``E_i = c + J dQ_i``.
+
+    ``dQ_i = q_i - q0`` are the measured joint offsets of probe point i from where the
+    exploration began, ``E_i`` its errors; the offset c (the error at q0, with the plant's
+    curvature) is fitted too and dropped. For points exactly at ``q0 +- d e_j`` the fit is the
+    central difference ``(E+ - E-) / 2d`` of each joint's pair.
+
+    Shapes: E (p, m), dQ (p, n) with p >= n + 1 -> J (m, n).
+    """
+    E = np.asarray(E, dtype=np.float64)
+    dQ = np.asarray(dQ, dtype=np.float64)
+    if E.ndim != 2 or dQ.ndim != 2 or E.shape[0] != dQ.shape[0]:
+        raise ValueError(f"shapes: E {E.shape}, dQ {dQ.shape}")
+    A = np.hstack([np.ones((dQ.shape[0], 1)), dQ])
+    coef, *_ = np.linalg.lstsq(A, E, rcond=None)
+    return np.ascontiguousarray(coef[1:].T)
 
 
 def condition_number(J: np.ndarray, rank: int | None = None) -> float:
@@ -373,6 +399,11 @@ class UVSConfig:
     probe_reach: float = 0.25  # a probe target counts as reached within this fraction of d
     move_max_frames: int = 12
     noise_frames: int = 3
+    # "joint": joint by joint, q0 -> +d -> -d -> q0; "sweep": the 2n probe points in one pass,
+    # each a move of d from the last (+0, +1, -0, +2, -1, ...), J their least-squares fit.
+    # The sweep explores in 18 frames instead of 31, and the learned trials lost by it (13 of
+    # 40 paired against 18; controller README), so the joint order stays
+    probe_order: str = "joint"
     # frames held at each probe point; their median is its error. 3 makes a probe robust to
     # a selection that jumps for a frame; a learned selection of still images does not, and
     # the holds took 42 of each exploration's 58 frames: 1 gave 18 -> 26 of 60 paired learned
@@ -482,6 +513,8 @@ class UVSConfig:
             raise ValueError(f"rls_prior must be > 0, got {self.rls_prior}")
         if self.reprobe_delta < 0:
             raise ValueError(f"reprobe_delta must be >= 0, got {self.reprobe_delta}")
+        if self.probe_order not in PROBE_ORDERS:
+            raise ValueError(f"probe_order must be one of {PROBE_ORDERS}, got {self.probe_order!r}")
         for name in ("probe_frames", "noise_frames", "gate_window", "best_window",
                      "finish_frames", "max_explorations"):
             if getattr(self, name) < 1:
@@ -776,6 +809,20 @@ class UVSController:
                           f"{still:.3g} now: the selection changed, not the arm")
         self.noise = max(robust_sigma(np.stack(samples)), cfg.noise_floor)
         threshold = cfg.noise_factor * math.sqrt(2.0) * self.noise
+        if cfg.probe_order == "sweep":
+            J, useful, obs = yield from self._probe_sweep(obs, q0, base, threshold)
+        else:
+            J, useful, obs = yield from self._probe_joints(obs, q0, base, threshold)
+        if useful == 0:
+            raise ExplorationFailed("no joint changes the error above the noise level")
+        return J, obs
+
+    def _probe_joints(self, obs: Obs, q0: np.ndarray, base: float, threshold: float
+                      ) -> Generator[np.ndarray, Obs, tuple[np.ndarray, int, Obs]]:
+        """``probe_order="joint"``: joint by joint, q0 -> +d -> -d -> q0; each column is the
+        central difference of its two probe points."""
+        cfg = self.cfg
+        e = obs[0]
         J = np.zeros((e.shape[0], self.n))
         useful = 0
         for j in range(self.n):
@@ -804,9 +851,67 @@ class UVSController:
                 self.stats["probes_rejected"] += 1
                 delta = min(2.0 * delta, base * cfg.probe_max_scale)
             obs = yield from self._move_to(q0, obs, base)
-        if useful == 0:
-            raise ExplorationFailed("no joint changes the error above the noise level")
-        return J, obs
+        return J, useful, obs
+
+    def _probe_sweep(self, obs: Obs, q0: np.ndarray, base: float, threshold: float
+                     ) -> Generator[np.ndarray, Obs, tuple[np.ndarray, int, Obs]]:
+        """``probe_order="sweep"``: the 2n probe points ``q0 +- d e_j`` in the order +0, +1,
+        -0, +2, -1, ..., -(n-1), then back to q0. Consecutive points differ by at most d in
+        any joint, and the joints move at once, so each takes the frames of one move of d
+        (the joint order's +d -> -d is a move of 2d, and its returns to q0 a move more).
+
+        J is then the least-squares fit over every probe point ``i`` measured::
+
+            E_i = c + J (q_i - q0)
+
+        which for points exactly at ``q0 +- d e_j`` is the central difference of each joint's
+        pair, and takes out what the other joints' reach residuals moved. A joint whose column
+        changes the error across its probes (``|J[:, j]| span_j``) by no more than the noise
+        threshold is probed again, alone, with d doubled (the joint order's retry).
+        """
+        cfg = self.cfg
+        m = obs[0].shape[0]
+        deltas = np.full(self.n, base)
+        pending = list(range(self.n))
+        done = np.zeros(self.n, dtype=bool)
+        E_pts: list[np.ndarray] = []
+        Q_pts: list[np.ndarray] = []
+        J = np.zeros((m, self.n))
+        useful = 0
+        for _ in range(cfg.probe_retries + 1):
+            order = [(pending[0], 1.0)]
+            for a, b in zip(pending[1:], pending[:-1], strict=True):
+                order += [(a, 1.0), (b, -1.0)]
+            order.append((pending[-1], -1.0))
+            reached: dict[int, list[float]] = {j: [] for j in pending}
+            for j, sign in order:
+                if sign > 0:
+                    self.stats["probes"] += 1
+                target = q0.copy()
+                target[j] = (min(q0[j] + deltas[j], self.upper[j] - cfg.limit_margin) if sign > 0
+                             else max(q0[j] - deltas[j], self.lower[j] + cfg.limit_margin))
+                obs = yield from self._move_to(target, obs, float(deltas[j]))
+                obs = e_i, q_i = yield from self._hold(obs)
+                E_pts.append(e_i)
+                Q_pts.append(q_i)
+                reached[j].append(float(q_i[j]))
+            J = fit_probes(np.stack(E_pts), np.stack(Q_pts) - q0)
+            retry = []
+            for j in pending:
+                span = abs(reached[j][0] - reached[j][1])
+                if span >= 0.25 * deltas[j] and float(np.linalg.norm(J[:, j])) * span > threshold:
+                    done[j] = True
+                    useful += 1
+                else:
+                    self.stats["probes_rejected"] += 1
+                    retry.append(j)
+                    deltas[j] = min(2.0 * deltas[j], base * cfg.probe_max_scale)
+            pending = retry
+            if not pending:
+                break
+        J[:, ~done] = 0.0  # never above the noise: a zero column, as in the joint order
+        obs = yield from self._move_to(q0, obs, base)
+        return J, useful, obs
 
     def _move_to(self, target: np.ndarray, obs: Obs, delta: float = 0.0, *,
                  reach: float | None = None, frames: int | None = None

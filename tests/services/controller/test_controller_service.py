@@ -194,6 +194,8 @@ def test_the_flags_make_the_options_the_service_runs_with():
     probes = build_options(parse(["--probe-frames", "3", "--max-explorations", "8"])).uvs
     assert (probes.probe_frames, probes.max_explorations) == (3, 8)
     assert build_options(parse([])).uvs.probe_frames == 1  # session 38's default
+    assert build_options(parse([])).uvs.probe_order == "joint"
+    assert build_options(parse(["--probe-order", "sweep"])).uvs.probe_order == "sweep"
     with pytest.raises(ValueError, match="max_explorations must be >= 1"):
         build_options(parse(["--max-explorations", "0"]))
 

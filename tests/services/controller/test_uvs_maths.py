@@ -14,6 +14,7 @@ from covgs_controller.uvs import (
     condition_number,
     control_velocity,
     dls_pinv,
+    fit_probes,
     joint_limit_repulsion,
     limit_velocity,
     null_space_projector,
@@ -86,6 +87,76 @@ def test_exploration_estimates_the_jacobian_by_central_differences():
     J_num = numerical_jacobian(smooth_map, q0, 1e-5)
     assert np.max(np.abs(ctrl.J - J_num)) < 0.02
     assert np.allclose(q, q0, atol=0.03), "exploration returns to where it started"
+
+
+def test_fit_probes_is_the_central_difference_and_takes_out_the_other_joints_residuals():
+    # exact points q0 +- d e_j: (E+ - E-) / 2d per column, whatever the offset and curvature
+    J_true = np.array([[1.0, -2.0], [0.5, 3.0]])
+    dQ = np.array([[0.1, 0.0], [0.0, 0.1], [-0.1, 0.0], [0.0, -0.1]])
+    E = 0.7 + dQ @ J_true.T + 0.4 * (dQ ** 2).sum(axis=1, keepdims=True)  # a bowl: no slope
+    np.testing.assert_allclose(fit_probes(E, dQ), J_true, atol=1e-12)
+    # joint 1 still 0.02 off on its way back when joint 0's minus point is read: a central
+    # difference of joint 0's pair alone would be (E[2] - E[0]) / 0.2 = J[:, 0] - 0.1 J[:, 1]
+    dQ[2] = [-0.1, 0.02]
+    E = 0.7 + dQ @ J_true.T
+    np.testing.assert_allclose(fit_probes(E, dQ), J_true, atol=1e-12)
+    with pytest.raises(ValueError, match="shapes"):
+        fit_probes(E[:3], dQ)
+
+
+def _explored_frames(order: str, f, q0: np.ndarray) -> tuple[UVSController, int]:
+    ctrl = UVSController(q0.shape[0], UVSConfig(probe_delta=0.05, probe_order=order))
+    q = q0.copy()
+    for k in range(200):
+        qdot = ctrl.step(f(q), q, k * 0.1)
+        if ctrl.phase != "EXPLORE":
+            return ctrl, k
+        q = q + qdot * 0.1
+    raise AssertionError("still exploring")
+
+
+def test_the_sweep_measures_the_joint_orders_jacobian_in_about_half_the_frames():
+    q0 = np.array([0.3, -0.4, 0.8, 0.5])
+    sweep, sweep_frames = _explored_frames("sweep", smooth_map, q0)
+    joint, joint_frames = _explored_frames("joint", smooth_map, q0)
+    assert sweep.J is not None and joint.J is not None
+    assert sweep.stats["probes"] == 4 and sweep.stats["probes_rejected"] == 0
+    np.testing.assert_allclose(sweep.J, smooth_jacobian(q0), atol=0.02)  # O(d^2), as the joints'
+    np.testing.assert_allclose(sweep.J, joint.J, atol=0.01)
+    # the 2n points a move of d apart and one back to q0, after the noise frames: 2 + 8 + 1
+    n = q0.shape[0]
+    assert sweep_frames <= UVSConfig().noise_frames + 2 * n + 1 < joint_frames, (sweep_frames, joint_frames)
+
+
+def test_the_sweep_moves_each_joint_once_by_d_either_way_and_ends_where_it_began():
+    A = np.random.default_rng(4).normal(0.0, 0.5, (3, 5))
+    ctrl = UVSController(5, UVSConfig(probe_delta=0.1, probe_order="sweep"))
+    q0 = np.zeros(5)
+    q, most_off = q0.copy(), np.zeros(5)
+    for k in range(100):
+        qdot = ctrl.step(A @ q, q, k * 0.1)
+        if ctrl.phase != "EXPLORE":
+            break
+        q = q + qdot * 0.1
+        most_off = np.maximum(most_off, np.abs(q - q0))
+    assert ctrl.phase == "SERVO" and ctrl.J is not None
+    np.testing.assert_allclose(ctrl.J, A, atol=1e-9)  # a linear plant: exact
+    assert np.all(most_off <= 0.1 + 1e-9) and np.all(most_off >= 0.075)  # every joint, d at most
+    assert np.max(np.abs(q - q0)) <= 0.025  # back where it began, within the reach
+
+
+@pytest.mark.parametrize("order", ["sweep", "joint"])
+def test_either_order_repeats_a_probe_lost_in_the_noise_and_zeroes_a_joint_that_stays_there(order):
+    A = np.array([[1.0, 0.05, 0.0, 0.004], [0.0, 0.05, 1.0, 0.004]])
+    ctrl = UVSController(4, UVSConfig(probe_delta=0.1, noise_frames=8, probe_retries=4,
+                                      probe_max_scale=16.0, probe_frames=NOISY_AT_REST,
+                                      probe_order=order))
+    explore(ctrl, A, 0.005)
+    assert ctrl.phase == "SERVO" and ctrl.J is not None
+    assert ctrl.stats["probes"] == 3 + ctrl.stats["probes_rejected"]  # three joints got through
+    assert ctrl.stats["probes_rejected"] >= 5 + 1  # joint 3 all five times, joint 1 at least once
+    np.testing.assert_allclose(ctrl.J[:, 1], A[:, 1], atol=0.025)
+    np.testing.assert_array_equal(ctrl.J[:, 3], 0.0)
 
 
 def explore(ctrl: UVSController, A: np.ndarray, noise: float, seed: int = 3) -> None:
@@ -506,7 +577,8 @@ def test_the_config_refuses_settings_that_cannot_work_naming_the_field():
     for bad, name in ((dict(broyden_alpha=0.0), "broyden_alpha"), (dict(probe_frames=0), "probe_frames"),
                       (dict(gate_frames=-1), "gate_frames"), (dict(gate_rel=-0.5), "gate_rel"),
                       (dict(budget=-1.0), "budget"), (dict(best_window=0), "best_window"),
-                      (dict(rls_forget=1.5), "rls_forget"), (dict(rls_prior=0.0), "rls_prior")):
+                      (dict(rls_forget=1.5), "rls_forget"), (dict(rls_prior=0.0), "rls_prior"),
+                      (dict(probe_order="random"), "probe_order")):
         with pytest.raises(ValueError, match=name):
             UVSConfig(**bad)
     assert UVSConfig(gate_frames=0, probe_frames=1).gate_frames == 0  # the gate off is fine
