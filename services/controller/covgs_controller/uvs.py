@@ -870,14 +870,12 @@ class UVSController:
         threshold is probed again, alone, with d doubled (the joint order's retry).
         """
         cfg = self.cfg
-        m = obs[0].shape[0]
         deltas = np.full(self.n, base)
         pending = list(range(self.n))
         done = np.zeros(self.n, dtype=bool)
         E_pts: list[np.ndarray] = []
         Q_pts: list[np.ndarray] = []
-        J = np.zeros((m, self.n))
-        useful = 0
+        J = np.zeros((obs[0].shape[0], self.n))
         for _ in range(cfg.probe_retries + 1):
             order = [(pending[0], 1.0)]
             for a, b in zip(pending[1:], pending[:-1], strict=True):
@@ -901,7 +899,6 @@ class UVSController:
                 span = abs(reached[j][0] - reached[j][1])
                 if span >= 0.25 * deltas[j] and float(np.linalg.norm(J[:, j])) * span > threshold:
                     done[j] = True
-                    useful += 1
                 else:
                     self.stats["probes_rejected"] += 1
                     retry.append(j)
@@ -911,7 +908,7 @@ class UVSController:
                 break
         J[:, ~done] = 0.0  # never above the noise: a zero column, as in the joint order
         obs = yield from self._move_to(q0, obs, base)
-        return J, useful, obs
+        return J, int(done.sum()), obs
 
     def _move_to(self, target: np.ndarray, obs: Obs, delta: float = 0.0, *,
                  reach: float | None = None, frames: int | None = None
