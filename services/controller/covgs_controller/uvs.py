@@ -401,8 +401,9 @@ class UVSConfig:
     noise_frames: int = 3
     # "joint": joint by joint, q0 -> +d -> -d -> q0; "sweep": the 2n probe points in one pass,
     # each a move of d from the last (+0, +1, -0, +2, -1, ...), J their least-squares fit.
-    # The sweep explores in 18 frames instead of 31, and the learned trials lost by it (13 of
-    # 40 paired against 18; controller README), so the joint order stays
+    # The sweep explores in 18 frames instead of 31, and the learned trials lost by it (21 of
+    # 60 paired against 26, the saved frames spent on re-probes; controller README), so the
+    # joint order stays
     probe_order: str = "joint"
     # frames held at each probe point; their median is its error. 3 makes a probe robust to
     # a selection that jumps for a frame; a learned selection of still images does not, and
