@@ -1,15 +1,21 @@
 """``covgs demo``: the main job, end to end, through the real commands and services.
 
-1. record the human demonstrations of hammers A, B and C, and the robot's random-motion
-   evaluation videos of A to D, in the simulator (``covgs demos record``);
+1. record the human demonstrations of hammers A, B and C in the simulator (``covgs demos
+   record``);
 2. start the live deployment (``covgs up``: router, trainer, simulator, perception);
 3. submit a training job to the trainer over HTTP and follow its progress (``covgs jobs``);
 4. watch perception pick up the new model by itself (the trainer announces the job on the bus);
-5. evaluate the selection on the evaluation videos (``covgs eval selection``);
+5. evaluate the selection on the robot's random-motion evaluation videos of A to D (``covgs
+   eval selection``);
 6. run robot trials with random grasps on A to D through sim, perception and controller
    processes in lockstep (``covgs eval trials``), learned and oracle errors (and the baselines
    when they are installed);
 7. write the report (Markdown and HTML) and print the results table.
+
+What does not need the model runs beside the training, in a thread of its own (:class:`Beside`):
+the evaluation videos, the baselines' data and model, and the oracle's and the baselines'
+trials. The training runs on one core (the trainer's worker, one torch thread), and the machine
+this is made for has two.
 
 Presets: ``quick`` (the default of ``make demo``: fewer, shorter demonstrations and fewer
 training steps; still learned, never a shipped answer) and ``full`` (the paper's scale: 10
@@ -21,16 +27,19 @@ This module only runs commands and speaks HTTP; it imports no service.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from covgs_shared.procs import covgs_argv as covgs
 from covgs_shared.procs import free_port
@@ -78,11 +87,22 @@ class Stages:
         self.logs = out / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.timing: list[tuple[str, float]] = []
+        self.stopped = threading.Event()  # set: no further stage starts (the run has failed)
+        self.suffix = ""  # after the stage names in the timing (see :meth:`beside`)
+
+    def beside(self, suffix: str = " (beside train)") -> Stages:
+        """These stages for work run beside the main line: the same logs, timing and stop,
+        their timing rows marked with ``suffix``."""
+        other = copy.copy(self)
+        other.suffix = suffix
+        return other
 
     def say(self, text: str) -> None:
         print(f"[demo] {text}", flush=True)
 
     def run(self, name: str, argv: list[str], quiet: bool = True, check: bool = True) -> int:
+        if self.stopped.is_set():
+            raise RuntimeError(f"{name} not started: the run has stopped")
         log = self.logs / f"{name}.log"
         base = covgs()
         shown = ["covgs", *argv[len(base):]] if argv[:len(base)] == base else argv
@@ -94,11 +114,48 @@ class Stages:
             else:
                 rc = subprocess.call(argv, stdin=subprocess.DEVNULL)
         dt = time.monotonic() - t0
-        self.timing.append((name, dt))
+        self.timing.append((name + self.suffix, dt))
         if rc != 0 and check:
             tail = log.read_text()[-2000:] if quiet else ""
             raise RuntimeError(f"{name} failed with code {rc} after {dt:.0f}s; log {log}\n{tail}")
         return rc
+
+
+T = TypeVar("T")
+
+
+class Beside(Generic[T]):
+    """``fn`` run in a thread beside the main stages: started on entering, its result (or its
+    error, raised again) from :meth:`join`. Leaving the block on an error stops ``st``'s further
+    stages and waits for the one running, so that no stage outlives the run."""
+
+    def __init__(self, st: Stages, fn: Callable[[], T]) -> None:
+        self.st = st
+        self.fn = fn
+        self._result: T | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="demo-beside", daemon=True)
+
+    def _work(self) -> None:
+        try:
+            self._result = self.fn()
+        except BaseException as e:  # noqa: BLE001 - handed to join() in the main thread
+            self._error = e
+
+    def __enter__(self) -> Beside[T]:
+        self._thread.start()
+        return self
+
+    def join(self) -> T:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._result  # type: ignore[return-value]  # fn returned it
+
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        if exc_type is not None:
+            self.st.stopped.set()
+        self._thread.join()
 
 
 def _dataset_ready(path: Path, episodes: int, **recorded: Any) -> bool:
@@ -116,8 +173,8 @@ def _dataset_ready(path: Path, episodes: int, **recorded: Any) -> bool:
         return False
 
 
-def record_all(st: Stages, preset: Preset, data: Path, seed: int) -> tuple[list[Path], list[Path]]:
-    human, robot = [], []
+def record_human(st: Stages, preset: Preset, data: Path, seed: int) -> list[Path]:
+    human = []
     for i, h in enumerate(HAMMERS_TRAIN):
         d = data / f"human-{h}"
         # (recorded with one demonstrator before session 12: recorded again)
@@ -129,6 +186,11 @@ def record_all(st: Stages, preset: Preset, data: Path, seed: int) -> tuple[list[
                 "--min-frames", str(preset.demo_frames[0]), "--max-frames", str(preset.demo_frames[1]),
                 "--width", str(DEMO_SIZE[0]), "--height", str(DEMO_SIZE[1])))
         human.append(d)
+    return human
+
+
+def record_eval(st: Stages, preset: Preset, data: Path, seed: int) -> list[Path]:
+    robot = []
     for i, h in enumerate(HAMMERS_ALL):
         d = data / f"eval-{h}"
         if not _dataset_ready(d, preset.eval_videos):
@@ -139,7 +201,7 @@ def record_all(st: Stages, preset: Preset, data: Path, seed: int) -> tuple[list[
                 "--min-frames", str(preset.eval_frames[0]), "--max-frames", str(preset.eval_frames[1]),
                 "--width", str(DEMO_SIZE[0]), "--height", str(DEMO_SIZE[1])))
         robot.append(d)
-    return human, robot
+    return robot
 
 
 def prepare_baselines(st: Stages, preset: Preset, out: Path, seed: int) -> list[tuple[str, list[str]]]:
@@ -168,6 +230,36 @@ def prepare_baselines(st: Stages, preset: Preset, out: Path, seed: int) -> list[
                                  "--epochs", str(preset.bc_epochs)))
     return [("replay", ["--method", "replay", f"--method-arg=--trajectory={trajs}/traj_{{hammer}}.json"]),
             ("bc", ["--method", "bc", f"--method-arg=--model={bc_model}"])]
+
+
+def run_trials(st: Stages, preset: Preset, out: Path, name: str, extra: list[str], trials: int,
+               seed: int) -> Path | None:
+    """``covgs eval trials`` of one method on A to D -> its record, or None when a baseline's
+    run failed (the learned and oracle runs must not fail: an error)."""
+    # the learned system sees the resolution it learned from (the demonstrations')
+    w, h = DEMO_SIZE if name == "learned" else preset.trial_size
+    j = out / f"trials-{name}.json"
+    argv = covgs("eval", "trials", *extra, "--hammers", ",".join(HAMMERS_ALL),
+                 "--trials", str(trials), "--seed", str(seed + 500), "--json", str(j),
+                 f"--sim-arg=--width={w}", f"--sim-arg=--height={h}",
+                 "--max-sim-time", str(preset.max_sim_time),
+                 "--log-dir", str(st.logs / f"trials-{name}"))
+    rc = st.run(f"trials-{name}", argv, check=name in ("learned", "oracle"))
+    return j if rc == 0 else None
+
+
+def beside_training(st: Stages, preset: Preset, out: Path, seed: int, trials: int,
+                    baselines: bool) -> tuple[list[Path], list[Path]]:
+    """What needs no model, run while it trains: the evaluation videos, then the oracle's
+    and (with ``baselines``) the baselines' trials. -> (evaluation videos, trial records)."""
+    t0 = time.monotonic()
+    robot = record_eval(st, preset, out / "data", seed)
+    methods = [("oracle", ["--errors", "oracle"])]
+    if baselines:
+        methods += prepare_baselines(st, preset, out, seed)
+    records = [run_trials(st, preset, out, name, extra, trials, seed) for name, extra in methods]
+    st.timing.append(("beside-train, all of it", time.monotonic() - t0))
+    return robot, [r for r in records if r is not None]
 
 
 def _clear(path: Path) -> None:
@@ -280,59 +372,49 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
     t_start = time.monotonic()
     trials = ns.trials or preset.trials
     try:
-        human, robot = record_all(st, preset, out / "data", ns.seed)
+        human = record_human(st, preset, out / "data", ns.seed)
         port = free_port()
         endpoint, root = f"tcp/127.0.0.1:{port}", f"demo{port}"
         trainer_port = free_port()
         url = f"http://127.0.0.1:{trainer_port}"
         compose = out / "compose.yaml"
         compose.write_text(compose_text(endpoint, root, trainer_port, out / "trainer"))
-        st.say(f"starting the live deployment ({compose}); logs in {st.logs}")
         model = out / "model.pt"
-        t0 = time.monotonic()
-        with Deployment(st, compose) as dep:
-            wait_http(url, 120, dep)
-            st.timing.append(("start-services", time.monotonic() - t0))
-            sets = [a for kv in (ns.set or []) for a in ("--set", kv)]
-            for k, v in preset.hyperparameters.items():
-                if not any(s.startswith(f"{k}=") for s in ns.set):
-                    sets += ["--set", f"{k}={v}"]
-            st.run("train", covgs("jobs", "--url", url, "submit", "--task", "hammering",
-                                  "--submission-id", f"demo-{ns.seed}-{ns.preset}", "--wait",
-                                  "--dataset", *map(str, human), *sets), quiet=False)
-            job_id = _job_id(url)
-            st.run("fetch-model", covgs("jobs", "--url", url, "artifact", job_id, "--out", str(model)))
-            t1 = time.monotonic()
-            served = ""
-            while time.monotonic() - t1 < 120 and not served:
-                served = perception_model(endpoint, root)
-            st.timing.append(("perception-pickup", time.monotonic() - t1))
-            st.say(f"perception serves model {served or '(none: see logs/services.log)'}")
-            job_url = f"{url}/api/jobs/{job_id}"
-            job = _get_json(job_url)
-            _write_json(out / "job.json", job)
-            _write_json(out / "job_metrics.json", _get_json(f"{job_url}/metrics"))
+        with Beside(st, lambda: beside_training(st.beside(), preset, out, ns.seed, trials,
+                                                not ns.skip_baselines)) as side:
+            st.say(f"starting the live deployment ({compose}); logs in {st.logs}")
+            t0 = time.monotonic()
+            with Deployment(st, compose) as dep:
+                wait_http(url, 120, dep)
+                st.timing.append(("start-services", time.monotonic() - t0))
+                sets = [a for kv in (ns.set or []) for a in ("--set", kv)]
+                for k, v in preset.hyperparameters.items():
+                    if not any(s.startswith(f"{k}=") for s in ns.set):
+                        sets += ["--set", f"{k}={v}"]
+                st.run("train", covgs("jobs", "--url", url, "submit", "--task", "hammering",
+                                      "--submission-id", f"demo-{ns.seed}-{ns.preset}", "--wait",
+                                      "--dataset", *map(str, human), *sets), quiet=False)
+                job_id = _job_id(url)
+                st.run("fetch-model", covgs("jobs", "--url", url, "artifact", job_id, "--out",
+                                            str(model)))
+                t1 = time.monotonic()
+                served = ""
+                while time.monotonic() - t1 < 120 and not served:
+                    served = perception_model(endpoint, root)
+                st.timing.append(("perception-pickup", time.monotonic() - t1))
+                st.say(f"perception serves model {served or '(none: see logs/services.log)'}")
+                job_url = f"{url}/api/jobs/{job_id}"
+                job = _get_json(job_url)
+                _write_json(out / "job.json", job)
+                _write_json(out / "job_metrics.json", _get_json(f"{job_url}/metrics"))
+            robot, other_trials = side.join()
         sel_json = out / "selection.json"
         st.run("eval-selection", covgs("eval", "selection", "--model", str(model), "--videos",
                                        *map(str, robot), "--json", str(sel_json),
                                        "--threads", "1"))
-        trial_jsons = []
-        methods = [("learned", ["--errors", "perception", "--model", str(model)]),
-                   ("oracle", ["--errors", "oracle"])]
-        if not ns.skip_baselines:
-            methods += prepare_baselines(st, preset, out, ns.seed)
-        for name, extra in methods:
-            # the learned system sees the resolution it learned from (the demonstrations')
-            w, h = DEMO_SIZE if name == "learned" else preset.trial_size
-            j = out / f"trials-{name}.json"
-            argv = covgs("eval", "trials", *extra, "--hammers", ",".join(HAMMERS_ALL),
-                         "--trials", str(trials), "--seed", str(ns.seed + 500), "--json", str(j),
-                         f"--sim-arg=--width={w}", f"--sim-arg=--height={h}",
-                         "--max-sim-time", str(preset.max_sim_time),
-                         "--log-dir", str(st.logs / f"trials-{name}"))
-            rc = st.run(f"trials-{name}", argv, check=name in ("learned", "oracle"))
-            if rc == 0:
-                trial_jsons.append(j)
+        learned = run_trials(st, preset, out, "learned",
+                             ["--errors", "perception", "--model", str(model)], trials, ns.seed)
+        trial_jsons = [j for j in (learned, *other_trials) if j is not None]
         st.timing.append(("total", time.monotonic() - t_start))
         from covgs_shared.report import write_report
 

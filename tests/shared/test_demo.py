@@ -1,11 +1,15 @@
-"""The main job's pure parts: which recorded datasets it may reuse."""
+"""The main job's parts: which recorded datasets it may reuse, its stages, and the work it
+runs beside the training."""
 
 from __future__ import annotations
 
 import json
+import sys
+import threading
 from pathlib import Path
 
-from covgs_shared.demo import _dataset_ready
+import pytest
+from covgs_shared.demo import Beside, Stages, _dataset_ready
 
 
 def _info(path: Path, episodes: int, **made: object) -> Path:
@@ -28,3 +32,46 @@ def test_a_dataset_is_reused_only_when_recorded_as_asked(tmp_path: Path) -> None
     (tmp_path / "broken" / "meta").mkdir(parents=True)
     (tmp_path / "broken" / "meta" / "info.json").write_text("{not json")
     assert not _dataset_ready(tmp_path / "broken", 10)
+
+
+def test_a_stage_runs_a_real_process_and_times_it_with_its_mark(tmp_path: Path) -> None:
+    st = Stages(tmp_path)
+    side = st.beside(" (beside train)")
+    assert side.run("ok", [sys.executable, "-c", "print('hi')"]) == 0
+    assert (tmp_path / "logs" / "ok.log").read_text().strip() == "hi"
+    assert st.run("fails", [sys.executable, "-c", "raise SystemExit(3)"], check=False) == 3
+    with pytest.raises(RuntimeError, match="fails-too failed with code 4"):
+        st.run("fails-too", [sys.executable, "-c", "raise SystemExit(4)"])
+    # one timing list, the side's rows marked
+    assert [n for n, _ in st.timing] == ["ok (beside train)", "fails", "fails-too"]
+
+
+def test_work_beside_hands_back_its_result_or_its_error(tmp_path: Path) -> None:
+    st = Stages(tmp_path)
+    with Beside(st, lambda: 41 + 1) as ok:
+        assert ok.join() == 42
+
+    def boom() -> int:
+        raise RuntimeError("record-eval-A failed")
+
+    with Beside(st, boom) as bad, pytest.raises(RuntimeError, match="record-eval-A failed"):
+        bad.join()
+    assert not st.stopped.is_set()  # the error was the side's, handled by the main line
+
+
+def test_an_error_in_the_main_line_stops_the_stages_beside_it(tmp_path: Path) -> None:
+    st = Stages(tmp_path)
+    started = threading.Event()
+    ran: list[int] = []
+
+    def side() -> None:
+        started.set()
+        st.stopped.wait(10)  # a stage of its own still running when the main line fails
+        ran.append(st.run("after", [sys.executable, "-c", "pass"]))
+
+    with pytest.raises(ValueError, match="training failed"), Beside(st, side) as b:
+        started.wait(10)
+        raise ValueError("training failed")
+    assert st.stopped.is_set() and ran == []  # the next stage did not start
+    with pytest.raises(RuntimeError, match="after not started: the run has stopped"):
+        b.join()
