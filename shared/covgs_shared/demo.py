@@ -98,7 +98,10 @@ class Stages:
         return other
 
     def say(self, text: str) -> None:
-        print(f"[demo] {text}", flush=True)
+        # beside the main line, a line of its own: the training's progress bar redraws its
+        # line without ending it
+        lead = "\n" if self.suffix else ""
+        print(f"{lead}[demo] {text}", flush=True)
 
     def run(self, name: str, argv: list[str], quiet: bool = True, check: bool = True) -> int:
         if self.stopped.is_set():
@@ -139,7 +142,7 @@ class Beside(Generic[T]):
     def _work(self) -> None:
         try:
             self._result = self.fn()
-        except BaseException as e:  # noqa: BLE001 - handed to join() in the main thread
+        except BaseException as e:  # handed to join(), in the main thread
             self._error = e
 
     def __enter__(self) -> Beside[T]:
