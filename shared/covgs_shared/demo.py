@@ -14,8 +14,9 @@
 
 What does not need the model runs beside the training, in a thread of its own (:class:`Beside`):
 the evaluation videos, the baselines' data and model, and the oracle's and the baselines'
-trials. The training runs on one core (the trainer's worker, one torch thread), and the machine
-this is made for has two.
+trials; and the selection's evaluation runs beside the learned trials. The training runs on one
+core (the trainer's worker, one torch thread), as do the selection and a trial's perception,
+and the machine this is made for has two.
 
 Presets: ``quick`` (the default of ``make demo``: fewer, shorter demonstrations and fewer
 training steps; still learned, never a shipped answer) and ``full`` (the paper's scale: 10
@@ -412,11 +413,15 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
                 _write_json(out / "job_metrics.json", _get_json(f"{job_url}/metrics"))
             robot, other_trials = side.join()
         sel_json = out / "selection.json"
-        st.run("eval-selection", covgs("eval", "selection", "--model", str(model), "--videos",
-                                       *map(str, robot), "--json", str(sel_json),
-                                       "--threads", "1"))
-        learned = run_trials(st, preset, out, "learned",
-                             ["--errors", "perception", "--model", str(model)], trials, ns.seed)
+        sel_st = st.beside(" (beside the learned trials)")
+        # one torch thread each: the selection's evaluation and the learned trials' perception
+        with Beside(st, lambda: sel_st.run("eval-selection", covgs(
+                "eval", "selection", "--model", str(model), "--videos", *map(str, robot),
+                "--json", str(sel_json), "--threads", "1"))) as selection:
+            learned = run_trials(st, preset, out, "learned",
+                                 ["--errors", "perception", "--model", str(model)], trials,
+                                 ns.seed)
+            selection.join()
         trial_jsons = [j for j in (learned, *other_trials) if j is not None]
         st.timing.append(("total", time.monotonic() - t_start))
         from covgs_shared.report import write_report
