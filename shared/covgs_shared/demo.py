@@ -91,7 +91,7 @@ class Stages:
         self.stopped = threading.Event()  # set: no further stage starts (the run has failed)
         self.suffix = ""  # after the stage names in the timing (see :meth:`beside`)
 
-    def beside(self, suffix: str = " (beside train)") -> Stages:
+    def beside(self, suffix: str) -> Stages:
         """These stages for work run beside the main line: the same logs, timing and stop,
         their timing rows marked with ``suffix``."""
         other = copy.copy(self)
@@ -384,7 +384,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
         compose = out / "compose.yaml"
         compose.write_text(compose_text(endpoint, root, trainer_port, out / "trainer"))
         model = out / "model.pt"
-        with Beside(st, lambda: beside_training(st.beside(), preset, out, ns.seed, trials,
+        side_st = st.beside(" (beside train)")
+        with Beside(st, lambda: beside_training(side_st, preset, out, ns.seed, trials,
                                                 not ns.skip_baselines)) as side:
             st.say(f"starting the live deployment ({compose}); logs in {st.logs}")
             t0 = time.monotonic()
