@@ -12,7 +12,7 @@
    when they are installed);
 7. write the report (Markdown and HTML) and print the results table.
 
-What does not need the model runs beside the training, in a thread of its own (:class:`Beside`):
+What does not need the model runs beside the training, in a thread of its own (:func:`run_beside`):
 the evaluation videos, the baselines' data and model, and the oracle's and the baselines'
 trials; and the selection's evaluation runs beside the learned trials. The training runs on one
 core (the trainer's worker, one torch thread), as do the selection and a trial's perception,
@@ -37,10 +37,12 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Generic, TypeVar
+from typing import Any, TypeVar
 
 from covgs_shared.procs import covgs_argv as covgs
 from covgs_shared.procs import free_port
@@ -128,38 +130,18 @@ class Stages:
 T = TypeVar("T")
 
 
-class Beside(Generic[T]):
-    """``fn`` run in a thread beside the main stages: started on entering, its result (or its
-    error, raised again) from :meth:`join`. Leaving the block on an error stops ``st``'s further
-    stages and waits for the one running, so that no stage outlives the run."""
-
-    def __init__(self, st: Stages, fn: Callable[[], T]) -> None:
-        self.st = st
-        self.fn = fn
-        self._result: T | None = None
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._work, name="demo-beside", daemon=True)
-
-    def _work(self) -> None:
+@contextmanager
+def run_beside(st: Stages, fn: Callable[[], T]) -> Iterator[Future[T]]:
+    """``fn`` run in a thread beside the main stages; its future's ``result()`` gives its
+    result or raises its error. Leaving the block on an error stops ``st``'s further stages
+    and waits for the one running, so that no stage outlives the run."""
+    with ThreadPoolExecutor(1, thread_name_prefix="demo-beside") as pool:
+        future = pool.submit(fn)
         try:
-            self._result = self.fn()
-        except BaseException as e:  # handed to join(), in the main thread
-            self._error = e
-
-    def __enter__(self) -> Beside[T]:
-        self._thread.start()
-        return self
-
-    def join(self) -> T:
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._result  # type: ignore[return-value]  # fn returned it
-
-    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
-        if exc_type is not None:
-            self.st.stopped.set()
-        self._thread.join()
+            yield future
+        except BaseException:
+            st.stopped.set()
+            raise
 
 
 def _dataset_ready(path: Path, episodes: int, **recorded: Any) -> bool:
@@ -385,7 +367,7 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
         compose.write_text(compose_text(endpoint, root, trainer_port, out / "trainer"))
         model = out / "model.pt"
         side_st = st.beside(" (beside train)")
-        with Beside(st, lambda: beside_training(side_st, preset, out, ns.seed, trials,
+        with run_beside(st, lambda: beside_training(side_st, preset, out, ns.seed, trials,
                                                 not ns.skip_baselines)) as side:
             st.say(f"starting the live deployment ({compose}); logs in {st.logs}")
             t0 = time.monotonic()
@@ -412,17 +394,17 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
                 job = _get_json(job_url)
                 _write_json(out / "job.json", job)
                 _write_json(out / "job_metrics.json", _get_json(f"{job_url}/metrics"))
-            robot, other_trials = side.join()
+            robot, other_trials = side.result()
         sel_json = out / "selection.json"
         sel_st = st.beside(" (beside the learned trials)")
         # one torch thread each: the selection's evaluation and the learned trials' perception
-        with Beside(st, lambda: sel_st.run("eval-selection", covgs(
+        with run_beside(st, lambda: sel_st.run("eval-selection", covgs(
                 "eval", "selection", "--model", str(model), "--videos", *map(str, robot),
                 "--json", str(sel_json), "--threads", "1"))) as selection:
             learned = run_trials(st, preset, out, "learned",
                                  ["--errors", "perception", "--model", str(model)], trials,
                                  ns.seed)
-            selection.join()
+            selection.result()
         trial_jsons = [j for j in (learned, *other_trials) if j is not None]
         st.timing.append(("total", time.monotonic() - t_start))
         from covgs_shared.report import write_report

@@ -9,7 +9,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from covgs_shared.demo import Beside, Stages, _dataset_ready
+from covgs_shared.demo import Stages, _dataset_ready, run_beside
 
 
 def _info(path: Path, episodes: int, **made: object) -> Path:
@@ -48,14 +48,14 @@ def test_a_stage_runs_a_real_process_and_times_it_with_its_mark(tmp_path: Path) 
 
 def test_work_beside_hands_back_its_result_or_its_error(tmp_path: Path) -> None:
     st = Stages(tmp_path)
-    with Beside(st, lambda: 41 + 1) as ok:
-        assert ok.join() == 42
+    with run_beside(st, lambda: 41 + 1) as ok:
+        assert ok.result() == 42
 
     def boom() -> int:
         raise RuntimeError("record-eval-A failed")
 
-    with Beside(st, boom) as bad, pytest.raises(RuntimeError, match="record-eval-A failed"):
-        bad.join()
+    with run_beside(st, boom) as bad, pytest.raises(RuntimeError, match="record-eval-A failed"):
+        bad.result()
     assert not st.stopped.is_set()  # the error was the side's, handled by the main line
 
 
@@ -69,9 +69,9 @@ def test_an_error_in_the_main_line_stops_the_stages_beside_it(tmp_path: Path) ->
         st.stopped.wait(10)  # a stage of its own still running when the main line fails
         ran.append(st.run("after", [sys.executable, "-c", "pass"]))
 
-    with pytest.raises(ValueError, match="training failed"), Beside(st, side) as b:
+    with pytest.raises(ValueError, match="training failed"), run_beside(st, side) as b:
         started.wait(10)
         raise ValueError("training failed")
     assert st.stopped.is_set() and ran == []  # the next stage did not start
     with pytest.raises(RuntimeError, match="after not started: the run has stopped"):
-        b.join()
+        b.result()
