@@ -13,6 +13,14 @@ towards. Per hammer, over the training frames of :func:`~covgs_perception.learn.
   ``hammer.head_axis`` or ``nail.axis`` and within 10 degrees of it; a lone line end
   (``tool_line_nodes``) within the tube of ``hammer.head_axis``.
 
+Every label rests on what the demonstrations of a camera were found to agree on
+(:func:`~covgs_perception.learn.mining.find_goals`), so the report also measures that
+(``goals``, per camera): the mined goal point's distance from the projected ``nail.top``
+(``point_off_px``) and the mined axis direction's angle from the projected ``nail.axis``
+(``direction_off_deg``, unsigned, 0-90). The line labels only take lines within
+``MiningConfig.parallel_deg`` (5 degrees) of the mined axis, so an axis a few degrees off
+loses most of them and labels the wrong ones.
+
 The labels rest on the features' flow tracks to the video's end (``xy_final``), so the
 report also measures the tracks (``tracks``): of the features within the projected region
 of ``hammer.face_center`` in a training frame, the share tracked to the end
@@ -67,6 +75,10 @@ def label_quality(config: TrainConfig, datasets: list[str | Path]) -> dict[str, 
     if not videos:
         raise ValueError("no demonstration videos in the datasets")
     pool = training_pool(config, videos)
+    goals = {cam: _goal_against_truth(g, *next((truths[i][int(v.frame[0])], Ks[i])
+                                               for i, v in enumerate(videos) if v.camera == cam),
+                                      cam)
+             for cam, g in sorted(pool.goals.items())}
     count: dict[str, dict[str, list[float]]] = {}
     faces: dict[str, list[tuple[bool, bool, float]]] = {}
     for ref in pool.refs:
@@ -104,7 +116,28 @@ def label_quality(config: TrainConfig, datasets: list[str | Path]) -> dict[str, 
             out[h][k] = {"frames": f / n if n else float("nan"),
                          "per_frame": m / f if f else float("nan"),
                          "right": r / m if m else float("nan")}
-    return {"hammers": out, "tracks": {h: _track_summary(f) for h, f in sorted(faces.items())}}
+    return {"hammers": out, "tracks": {h: _track_summary(f) for h, f in sorted(faces.items())},
+            "goals": goals}
+
+
+def axis_off_deg(u: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """The unsigned angle (degrees, 0-90) between the direction ``u`` and the line through
+    the image points ``a`` and ``b``, either way round. Shapes: u, a, b (2,)."""
+    d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
+    u = np.asarray(u, np.float64)
+    c = abs(float(u @ d)) / max(float(np.linalg.norm(u) * np.linalg.norm(d)), 1e-12)
+    return float(np.degrees(np.arccos(min(1.0, c))))
+
+
+def _goal_against_truth(goal: Any, truth: Any, K: np.ndarray, cam: str) -> dict[str, Any]:
+    """The mined goal of camera ``cam`` against the nail's projection in one of its frames
+    (the nail stands still before a fixed camera)."""
+    top = truth_px(truth, cam, "nail.top")[:2]
+    a, b = (truth_px(truth, cam, f"nail.axis.{k}")[:2] for k in ("from", "to"))
+    return {"point_px": [float(x) for x in goal.point],
+            "direction": [float(x) for x in goal.direction],
+            "point_off_px": float(np.linalg.norm(np.asarray(goal.point) - top)),
+            "direction_off_deg": axis_off_deg(goal.direction, a, b)}
 
 
 def _face_tracks(v: data.PreparedVideo, t: int, truth: Any, truth_end: Any, K: np.ndarray
@@ -150,6 +183,13 @@ def table(report: dict[str, Any]) -> str:
     for h, t in report.get("tracks", {}).items():
         rows.append(f"| {h} | {t['face_features']} | {100 * t['face_tracked']:.1f}% | "
                     f"{100 * t['face_end_right']:.1f}% | {t['face_end_along_px']:.1f} px |")
+    if report.get("goals"):
+        rows += ["", "| camera | mined goal point | off the nail top | mined axis "
+                 "| off the nail's axis |", "|---|---|---|---|---|"]
+        for cam, g in report["goals"].items():
+            (px, py), (ux, uy) = g["point_px"], g["direction"]
+            rows.append(f"| {cam} | ({px:.1f}, {py:.1f}) px | {g['point_off_px']:.1f} px | "
+                        f"({ux:.3f}, {uy:.3f}) | {g['direction_off_deg']:.1f} deg |")
     return "\n".join(rows)
 
 

@@ -80,3 +80,30 @@ def test_a_lagging_track_shows_as_an_offset_up_the_head() -> None:
     assert s["face_tracked"] == pytest.approx(0.75)
     assert s["face_end_right"] == pytest.approx(1 / 3)
     assert s["face_end_along_px"] == pytest.approx(20.0)
+
+
+def test_the_report_measures_the_mined_goal(folders: list[Path], tmp_path: Path) -> None:
+    cfg = TrainConfig.from_dict({**SMALL, "cache_dir": str(tmp_path / "c")})
+    goals = label_quality(cfg, [str(f) for f in folders])["goals"]
+    assert goals, "a goal per camera"
+    from covgs_perception.learn.label_report import axis_off_deg
+
+    for cam, g in goals.items():
+        assert g["point_off_px"] < 5.0, (cam, g)  # the mining finds the nail's top
+        # the synthetic nail stands vertical: the angle is the mined direction's from it
+        assert g["direction_off_deg"] == pytest.approx(
+            axis_off_deg(np.array(g["direction"]), np.zeros(2), np.array([0.0, 1.0])))
+        # and this plain scene's six demonstrations still leave it some degrees off (7)
+        assert 0.0 <= g["direction_off_deg"] < 10.0, (cam, g)
+
+
+def test_axis_off_deg_is_unsigned_and_order_free() -> None:
+    from covgs_perception.learn.label_report import axis_off_deg
+
+    a, b = np.array([10.0, 10.0]), np.array([10.0, 40.0])  # a vertical line
+    assert axis_off_deg(np.array([0.0, -1.0]), a, b) == pytest.approx(0.0)
+    assert axis_off_deg(np.array([0.0, 1.0]), b, a) == pytest.approx(0.0)
+    assert axis_off_deg(np.array([1.0, 0.0]), a, b) == pytest.approx(90.0)
+    # the quick demo's right camera: (-0.259, -0.966) against a nail 1.06 deg off vertical
+    u = np.array([-0.259, -0.966])
+    assert axis_off_deg(u, np.zeros(2), np.array([0.0185, -1.0])) == pytest.approx(16.07, abs=0.05)
