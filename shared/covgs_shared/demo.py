@@ -366,6 +366,10 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
         compose = out / "compose.yaml"
         compose.write_text(compose_text(endpoint, root, trainer_port, out / "trainer"))
         model = out / "model.pt"
+        sets = [a for kv in (ns.set or []) for a in ("--set", kv)]
+        for k, v in preset.hyperparameters.items():
+            if not any(s.startswith(f"{k}=") for s in ns.set):
+                sets += ["--set", f"{k}={v}"]
         side_st = st.beside(" (beside train)")
         with run_beside(st, lambda: beside_training(side_st, preset, out, ns.seed, trials,
                                                 not ns.skip_baselines)) as side:
@@ -374,10 +378,6 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
             with Deployment(st, compose) as dep:
                 wait_http(url, 120, dep)
                 st.timing.append(("start-services", time.monotonic() - t0))
-                sets = [a for kv in (ns.set or []) for a in ("--set", kv)]
-                for k, v in preset.hyperparameters.items():
-                    if not any(s.startswith(f"{k}=") for s in ns.set):
-                        sets += ["--set", f"{k}={v}"]
                 st.run("train", covgs("jobs", "--url", url, "submit", "--task", "hammering",
                                       "--submission-id", f"demo-{ns.seed}-{ns.preset}", "--wait",
                                       "--dataset", *map(str, human), *sets), quiet=False)
@@ -395,12 +395,19 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
                 _write_json(out / "job.json", job)
                 _write_json(out / "job_metrics.json", _get_json(f"{job_url}/metrics"))
             robot, other_trials = side.result()
-        sel_json = out / "selection.json"
+        sel_json, labels_json = out / "selection.json", out / "labels.json"
         sel_st = st.beside(" (beside the learned trials)")
-        # one torch thread each: the selection's evaluation and the learned trials' perception
-        with run_beside(st, lambda: sel_st.run("eval-selection", covgs(
+
+        def evaluations() -> None:
+            # one torch thread: the learned trials' perception has the other core
+            sel_st.run("eval-selection", covgs(
                 "eval", "selection", "--model", str(model), "--videos", *map(str, robot),
-                "--json", str(sel_json), "--threads", "1"))) as selection:
+                "--json", str(sel_json), "--threads", "1"))
+            # the training's own preparation is cached: this reads it again (seconds)
+            sel_st.run("eval-labels", covgs("eval", "labels", "--dataset", *map(str, human),
+                                            *sets, "--json", str(labels_json)), check=False)
+
+        with run_beside(st, evaluations) as selection:
             learned = run_trials(st, preset, out, "learned",
                                  ["--errors", "perception", "--model", str(model)], trials,
                                  ns.seed)
@@ -410,7 +417,8 @@ def main(argv: list[str] | None = None, prog: str = "covgs demo") -> int:
         from covgs_shared.report import write_report
 
         report = write_report(out, selection=sel_json, trials=trial_jsons, timing=st.timing,
-                              job=out / "job.json", served_model=served, preset=ns.preset)
+                              job=out / "job.json", served_model=served, preset=ns.preset,
+                              labels=labels_json)
         print(report.read_text() if report.suffix == ".md" else "")
         st.say(f"report: {report} and {report.with_suffix('.html')}")
         return 0

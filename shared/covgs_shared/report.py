@@ -112,8 +112,36 @@ def error_curves(records: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
+def labels_section(report: dict[str, Any]) -> list[str]:
+    """Markdown lines of ``covgs eval labels``' JSON: what the demonstrations were found to agree
+    on per camera, and the training labels per hammer, both against the sim's truth."""
+    lines = ["## Training labels (against the sim's truth, which training never reads)", ""]
+    goals = report.get("goals") or {}
+    if goals:
+        lines += ["The goal the demonstrations of each camera agree on; every line label lies "
+                  "within 5 degrees of its axis, so an axis further off leaves them wrong.", "",
+                  "| camera | goal point off the nail top | axis off the nail's axis |",
+                  "|---|---|---|"]
+        lines += [f"| {cam} | {g['point_off_px']:.1f} px | {g['direction_off_deg']:.1f} deg |"
+                  for cam, g in goals.items()]
+        lines.append("")
+    hammers = report.get("hammers") or {}
+    if hammers:
+        kinds = [k for k in next(iter(hammers.values())) if k != "frames"]
+        lines += ["Share of training frames with such a label, and the share of those labels "
+                  "that are right.", "", "| hammer | frames | " + " | ".join(kinds) + " |",
+                  "|---|---|" + "---|" * len(kinds)]
+        for h, r in hammers.items():
+            cells = [f"{100 * r[k]['frames']:.1f}%, {100 * r[k]['right']:.1f}% right"
+                     if r[k]["frames"] else "none" for k in kinds]
+            lines.append(f"| {h} | {r['frames']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
 def write_report(out: Path, selection: Path | None, trials: list[Path], timing: list[tuple[str, float]],
-                 job: Path | None = None, served_model: str = "", preset: str = "") -> Path:
+                 job: Path | None = None, served_model: str = "", preset: str = "",
+                 labels: Path | None = None) -> Path:
     out = Path(out)
     lines = [f"# covgs run report{f' ({preset} preset)' if preset else ''}", ""]
     table, records = trials_table(trials)
@@ -150,6 +178,9 @@ def write_report(out: Path, selection: Path | None, trials: list[Path], timing: 
             lines += [f"| {k} | {_fmt(v)} |" for k, v in sorted(metrics.items())
                       if not isinstance(v, dict | list)]
             lines.append("")
+    label_report = _load(labels)
+    if label_report:
+        lines += labels_section(label_report)
     lines += ["## Timing", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {name} | {sec:.1f} |" for name, sec in timing]
     md_path = out / "report.md"

@@ -37,3 +37,29 @@ def test_the_report_states_the_trials_time_limit_and_the_selection_during_them(t
     assert "| covgs-il+uvs:m | stereo |  | 50% (1/2) | 0% (0/2, met 1) |  |" in text
     assert "| covgs-il+uvs:m |  | PP 50% |" in text
     assert (tmp_path / "report.html").exists()
+
+
+def test_the_report_shows_the_mined_goal_and_the_labels(tmp_path):
+    import json
+
+    from covgs_shared.report import write_report
+
+    labels = tmp_path / "labels.json"  # as `covgs eval labels --json` writes it
+    labels.write_text(json.dumps({
+        "hammers": {"B": {"frames": 128,
+                          "pp_tool": {"frames": 0.781, "per_frame": 11.7, "right": 0.921},
+                          "ll_tool": {"frames": 0.0, "per_frame": float("nan"),
+                                      "right": float("nan")}}},
+        "tracks": {},
+        "goals": {"right": {"point_px": [341.4, 326.3], "direction": [-0.259, -0.966],
+                            "point_off_px": 1.8, "direction_off_deg": 16.07}}}))
+    text = write_report(tmp_path, None, [], [("train", 1.0)], labels=labels).read_text()
+    assert "## Training labels" in text
+    assert "| right | 1.8 px | 16.1 deg |" in text
+    assert "| B | 128 | 78.1%, 92.1% right | none |" in text
+    # the section comes before the timing, and a missing file leaves it out
+    assert text.index("## Training labels") < text.index("## Timing")
+    other = tmp_path / "other"
+    other.mkdir()
+    assert "Training labels" not in write_report(other, None, [], [], labels=other / "no.json"
+                                                 ).read_text()
