@@ -75,9 +75,10 @@ def label_quality(config: TrainConfig, datasets: list[str | Path]) -> dict[str, 
     if not videos:
         raise ValueError("no demonstration videos in the datasets")
     pool = training_pool(config, videos)
-    goals = {cam: _goal_against_truth(g, *next((truths[i][int(v.frame[0])], Ks[i])
-                                               for i, v in enumerate(videos) if v.camera == cam),
-                                      cam)
+    first: dict[str, tuple[Any, np.ndarray]] = {}  # camera -> its first frame's truth, K
+    for i, v in enumerate(videos):
+        first.setdefault(v.camera, (truths[i][int(v.frame[0])], Ks[i]))
+    goals = {cam: _goal_against_truth(g, *first[cam], cam)
              for cam, g in sorted(pool.goals.items())}
     count: dict[str, dict[str, list[float]]] = {}
     faces: dict[str, list[tuple[bool, bool, float]]] = {}

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from covgs_perception.learn.label_report import KINDS, label_quality, labels_main
+from covgs_perception.learn.label_report import KINDS, axis_off_deg, label_quality, labels_main
 from covgs_perception.learn.train import TrainConfig
 from synth import SynthDataset, write_folder
 
@@ -86,8 +86,6 @@ def test_the_report_measures_the_mined_goal(folders: list[Path], tmp_path: Path)
     cfg = TrainConfig.from_dict({**SMALL, "cache_dir": str(tmp_path / "c")})
     goals = label_quality(cfg, [str(f) for f in folders])["goals"]
     assert goals, "a goal per camera"
-    from covgs_perception.learn.label_report import axis_off_deg
-
     for cam, g in goals.items():
         assert g["point_off_px"] < 5.0, (cam, g)  # the mining finds the nail's top
         # the synthetic nail stands vertical: the angle is the mined direction's from it
@@ -98,8 +96,6 @@ def test_the_report_measures_the_mined_goal(folders: list[Path], tmp_path: Path)
 
 
 def test_axis_off_deg_is_unsigned_and_order_free() -> None:
-    from covgs_perception.learn.label_report import axis_off_deg
-
     a, b = np.array([10.0, 10.0]), np.array([10.0, 40.0])  # a vertical line
     assert axis_off_deg(np.array([0.0, -1.0]), a, b) == pytest.approx(0.0)
     assert axis_off_deg(np.array([0.0, 1.0]), b, a) == pytest.approx(0.0)
