@@ -6,7 +6,7 @@
 3. submit a training job to the trainer over HTTP and follow its progress (``covgs jobs``);
 4. watch perception pick up the new model by itself (the trainer announces the job on the bus);
 5. evaluate the selection on the robot's random-motion evaluation videos of A to D (``covgs
-   eval selection``);
+   eval selection``), and the training labels against the sim's truth (``covgs eval labels``);
 6. run robot trials with random grasps on A to D through sim, perception and controller
    processes in lockstep (``covgs eval trials``), learned and oracle errors (and the baselines
    when they are installed);
@@ -14,9 +14,9 @@
 
 What does not need the model runs beside the training, in a thread of its own (:func:`run_beside`):
 the evaluation videos, the baselines' data and model, and the oracle's and the baselines'
-trials; and the selection's evaluation runs beside the learned trials. The training runs on one
-core (the trainer's worker, one torch thread), as do the selection and a trial's perception,
-and the machine this is made for has two.
+trials; and the selection's and the labels' evaluations run beside the learned trials. The
+training runs on one core (the trainer's worker, one torch thread), as do the selection and a
+trial's perception, and the machine this is made for has two.
 
 Presets: ``quick`` (the default of ``make demo``: fewer, shorter demonstrations and fewer
 training steps; still learned, never a shipped answer) and ``full`` (the paper's scale: 10
