@@ -23,11 +23,14 @@ Definitions (one camera; ``t`` a kept frame, ``T`` the video's last frame; pixel
 * goal point ``g``: the location most often among the targets of the ``top_pairs`` best pairs
   of a frame, counted per demonstration (once each) and taken as the minimum over objects (the
   target must agree for every hammer);
-* goal direction ``u``: the direction of lines through pairs of movers' final positions that
-  pass by ``g`` (the head's edges end parallel to the target's axis, whatever the yaw of the
-  hammer; the handle's direction changes with it), voted by the frames of the final approach
-  (``axis_from`` to ``axis_until`` of each video, once per demonstration), the geometric mean
-  over objects.
+* goal direction ``u``: the direction of the tool's outline near ``g`` in each video's last
+  frame, the tool's pixels being those changed since its first (:func:`outline_votes`; the
+  head ends with its long sides parallel to the target's axis), once per demonstration, the
+  geometric mean over objects. Without line images (or with ``outline`` off): the direction
+  of lines through pairs of movers' final positions that pass by ``g``, voted by the frames of
+  the final approach (``axis_from`` to ``axis_until`` of each video). That vote hangs on the
+  few corners tracked to the end: with 4 demonstrations a hammer it came out up to 38 degrees
+  off, the outline within 1.4 on the same 28 views (session 42).
 
 Convention: ``u`` points from the target towards the tool side (up the hammer's head); the
 target line lies along ``-u`` from ``g``.
@@ -67,6 +70,12 @@ class MiningConfig:
     rigid_px: float = 60.0  # movers ending this near g carry the tool's motion
     rigid_match_px: float = 6.0  # features this near g mapped back into frame t are the tool's
     angle_bins: int = 90  # over 180 degrees
+    outline: bool = True  # the goal direction from the tool's outline at the end (when the
+    # videos carry their line images; else, or with False, from pairs of movers)
+    outline_change: float = 30.0  # a pixel whose colour changed this much (of 255, in some
+    # channel) from the first frame to the last lies on the tool
+    outline_px: float = 60.0  # the outline within this of g votes: about a head's length
+    # (further, the handle's sides outweigh the head's)
     target_parallel: bool = True  # target lines within parallel_deg of the axis as well (near
     # it is not enough: a 12 px line with both ends within 4 px of it can be 33 deg off)
     tool_min_speed: float = 0.0  # tool labels only on features moving at least this fast
@@ -79,7 +88,7 @@ class MiningConfig:
 
     def __post_init__(self) -> None:
         for name in ("move_px", "static_px", "goal_px", "tool_px", "axis_px", "axis_len_px",
-                     "target_len_px", "vote_until"):
+                     "target_len_px", "vote_until", "outline_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MiningConfig.{name} must be positive")
         if not 0.0 <= self.axis_from < self.axis_until <= 1.0:
@@ -87,6 +96,8 @@ class MiningConfig:
         for name in ("tool_min_speed", "tool_spread_px", "tool_spread_motion_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"MiningConfig.{name} must be >= 0")
+        if not self.outline_change > 0:
+            raise ValueError("MiningConfig.outline_change must be positive")
         if self.top_pairs < 1 or self.cell_px < 1 or self.angle_bins < 8:
             raise ValueError("MiningConfig.top_pairs, cell_px >= 1 and angle_bins >= 8")
 
@@ -101,7 +112,7 @@ class MiningConfig:
 
 PIXEL_FIELDS = ("move_px", "goal_px", "tool_px", "tool_slack_px", "axis_px", "target_axis_px",
                 "axis_len_px", "target_len_px", "rigid_px", "rigid_match_px", "tool_spread_px",
-                "tool_spread_motion_px")
+                "tool_spread_motion_px", "outline_px")
 
 
 def scale_for(size: tuple[int, int]) -> float:
@@ -208,7 +219,10 @@ def find_goals(videos: list[PreparedVideo], cfg: MiningConfig | None = None) -> 
         if not all(any(len(mv) >= 2 for v, sp in late if v.hammer == o for _, mv, _ in sp)
                    for o in objects):
             late = splits  # demonstrations whose motion ends early: no final approach to read
-        goals[cam] = Goal(g, _direction(late, g, cfg, objects),
+        u = _outline_direction(vs, g, cfg, objects) if cfg.outline else None
+        if u is None:
+            u = _direction(late, g, cfg, objects)
+        goals[cam] = Goal(g, _towards_tool(late, g, u, cfg),
                           {o: float(per_obj[o][iy, ix]) for o in objects})
     return goals
 
@@ -255,8 +269,12 @@ def _direction(splits: list[tuple[PreparedVideo, list[Split]]], g: np.ndarray,
                       for o in objects])
     score = np.exp(np.log(stack + 1e-6).mean(0))
     angle = (int(np.argmax(score)) + 0.5) / bins * np.pi
-    u = np.array([np.cos(angle), np.sin(angle)])
-    # towards the tool: the side of g where the movers end
+    return np.array([np.cos(angle), np.sin(angle)])
+
+
+def _towards_tool(splits: list[tuple[PreparedVideo, list[Split]]], g: np.ndarray,
+                  u: np.ndarray, cfg: MiningConfig) -> np.ndarray:
+    """``u`` or ``-u``: the one towards the side of ``g`` where the movers end."""
     side = []
     for v, sp in splits:
         for t, movers, _ in sp:
@@ -264,6 +282,83 @@ def _direction(splits: list[tuple[PreparedVideo, list[Split]]], g: np.ndarray,
             side.append(s[(off <= cfg.tool_px) & (np.abs(s) < cfg.axis_len_px)])
     sa = np.concatenate(side) if side else np.zeros(0)
     return -u if len(sa) and float(np.median(sa)) < 0 else u
+
+
+OUTLINE_SIGMA_PX = 3.0  # outline_votes' structure tensor window (pixels of its images)
+
+
+def outline_votes(first: np.ndarray, last: np.ndarray, g: np.ndarray, radius: float,
+                  change: float, bins: int) -> np.ndarray | None:
+    """The directions of the tool's outline near the goal, as a histogram.
+
+    The tool's pixels are those whose colour changed by ``change`` or more in some channel
+    from ``first`` (before the tool came) to ``last`` (the tool at the goal), cleaned of
+    single pixels. Each pixel of their outline within ``radius`` of ``g`` votes for its
+    tangent's direction (from the structure tensor of the blurred mask over
+    :data:`OUTLINE_SIGMA_PX`), weighted by the outline's strength there. A head ends with
+    its long sides parallel to the target's axis, whatever its texture and however few of
+    its corners are tracked; the handle's sides lie across them and mostly outside
+    ``radius``.
+
+    Convention: bin ``i`` holds directions in ``[i, i + 1) * pi / bins`` of ``atan2(dy, dx)``
+    in image pixels (y down), mod pi. None when no outline lies within ``radius``.
+
+    Shapes:
+        first, last (H, W, 3) uint8, g (2,) pixels of these images -> (bins,), sum 1
+    """
+    if first.shape != last.shape or first.ndim != 3:
+        raise ValueError(f"first and last must be two (H, W, 3) images, got {first.shape} "
+                         f"and {last.shape}")
+    diff = np.abs(last.astype(np.int16) - first.astype(np.int16)).max(axis=-1)
+    mask = (diff >= change).astype(np.uint8)
+    k = np.ones((3, 3), np.uint8)
+    mask = cv2.morphologyEx(cv2.morphologyEx(mask, cv2.MORPH_OPEN, k), cv2.MORPH_CLOSE, k)
+    soft = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 1.0)
+    gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
+    h, w = mask.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    weight = np.hypot(gx, gy) * (np.hypot(xx - g[0], yy - g[1]) < radius)
+    if not weight.sum() > 0:
+        return None
+    # the gradient's direction from the structure tensor over a few pixels: a pixel's own
+    # gradient follows the staircase of an oblique edge (a 10 degree side voted 0-20)
+    jxx, jyy, jxy = (cv2.GaussianBlur(a, (0, 0), OUTLINE_SIGMA_PX)
+                     for a in (gx * gx, gy * gy, gx * gy))
+    normal = 0.5 * np.arctan2(2.0 * jxy, jxx - jyy)
+    tangent = np.mod(normal + np.pi / 2, np.pi)  # the outline runs across its gradient
+    idx = (tangent / np.pi * bins).astype(np.int64) % bins
+    votes = np.bincount(idx.ravel(), weights=weight.ravel(), minlength=bins)
+    votes = votes + 0.5 * (np.roll(votes, 1) + np.roll(votes, -1))
+    return votes / votes.sum()
+
+
+def _outline_direction(videos: list[PreparedVideo], g: np.ndarray, cfg: MiningConfig,
+                       objects: list[str]) -> np.ndarray | None:
+    """The goal direction from the tool's outline at the end of each demonstration
+    (:func:`outline_votes` of its first and last kept frames' line images), each demonstration
+    once, the geometric mean over objects, its peak refined between bins; None when a video
+    has no line images or an object's demonstrations show no outline near ``g``."""
+    per_obj: dict[str, list[np.ndarray]] = {o: [] for o in objects}
+    for v in videos:
+        if v.line_images is None or len(v.line_images) < 2:
+            return None
+        s = v.line_images.shape[2] / v.size[0]  # video pixels -> line-image pixels
+        votes = outline_votes(v.line_images[0], v.line_images[-1], g * s,
+                              cfg.outline_px * s, cfg.outline_change, cfg.angle_bins)
+        if votes is not None:
+            per_obj[v.hammer].append(votes)
+    if any(not per_obj[o] for o in objects):
+        return None
+    stack = np.stack([np.mean(per_obj[o], axis=0) for o in objects])
+    score = np.exp(np.log(stack + 1e-6).mean(0))
+    bins = cfg.angle_bins
+    i = int(np.argmax(score))
+    left, mid, right = score[(i - 1) % bins], score[i], score[(i + 1) % bins]
+    curve = left - 2.0 * mid + right  # the parabola through the peak and its neighbours
+    shift = 0.5 * (left - right) / curve if curve < 0 else 0.0
+    angle = (i + 0.5 + shift) / bins * np.pi
+    return np.array([np.cos(angle), np.sin(angle)])
 
 
 def _along(p: np.ndarray, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

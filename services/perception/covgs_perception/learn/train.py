@@ -172,6 +172,10 @@ class TrainConfig:
     label_axis_len_px: float = 60.0  # agreement: how far up the goal axis the LL tool labels
     # reach (MiningConfig.axis_len_px, given for 640 x 480): about a head's length. With 120,
     # A's tool-line labels were 36% right and C's 62%; with 60, 96% and 93% (README)
+    label_outline: bool = True  # agreement: the goal axis from the tool's outline at the end
+    # of each demonstration (MiningConfig.outline; needs line_pixels' line images, else and
+    # with False: from pairs of tracked corners). With 4 demonstrations a hammer the corners'
+    # axis came out up to 38 degrees off, the outline's within 1.4 (session 42, README)
     tool_frame_share: float = 0.0  # agreement: this share of each order step's frame pairs is
     # drawn from the frames with a tool label of any kind (PP tool, LL tool line or its
     # unpaired ends), an object picked uniformly first (_draw_refs); the rest uniformly from all
@@ -378,7 +382,8 @@ def training_pool(config: TrainConfig, videos: list[data.PreparedVideo]) -> _Poo
              else mining.scale_for(videos[0].size))
         mcfg_px = dataclasses.replace(
             mining.MiningConfig(tool_spread_px=config.label_spread_px,
-                                axis_len_px=config.label_axis_len_px).scaled(f),
+                                axis_len_px=config.label_axis_len_px,
+                                outline=config.label_outline).scaled(f),
             tool_min_speed=config.label_min_speed)
         goals = mining.find_goals(videos, mcfg_px)
     return _Pool(videos, until=config.train_until, goals=goals,

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import cv2
 import numpy as np
 import pytest
 from covgs_perception.learn import data, mining
@@ -19,9 +22,80 @@ def videos(tmp_path_factory: pytest.TempPathFactory) -> list[data.PreparedVideo]
     return out
 
 
+@pytest.fixture(scope="module")
+def videos_with_images(tmp_path_factory: pytest.TempPathFactory) -> list[data.PreparedVideo]:
+    """The same scenes prepared with their line images (what the outline reads)."""
+    cache = str(tmp_path_factory.mktemp("cache"))
+    out: list[data.PreparedVideo] = []
+    for i, h in enumerate("AB"):
+        ds = data.open_dataset(SynthDataset(h, 3, length=32, seed=i))
+        out += data.prepare_dataset(ds, i, data.PrepConfig(96, 16, 2, 2, (4, 3),
+                                                           line_images=True), cache)
+    return out
+
+
 def test_config_validation_names_the_field() -> None:
     with pytest.raises(ValueError, match="goal_px"):
         mining.MiningConfig(goal_px=0)
+    with pytest.raises(ValueError, match="outline_change"):
+        mining.MiningConfig(outline_change=0)
+
+
+def _head(theta_deg: float, handle: bool = True, seed: int = 0
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A textured background, and the same with a striped 14 x 50 px head whose face centre
+    is at g and whose axis leaves g at ``theta_deg`` (image angle, y down), with a handle
+    across it at its far end. -> first, last, g."""
+    rng = np.random.default_rng(seed)
+    first = rng.integers(60, 200, (160, 200, 3)).astype(np.uint8)
+    first = cv2.GaussianBlur(first, (0, 0), 1.5)
+    last = first.copy()
+    g = np.array([100.0, 100.0])
+    u = np.array([np.cos(np.radians(theta_deg)), np.sin(np.radians(theta_deg))])
+    n = np.array([-u[1], u[0]])
+    if handle:
+        far = g + 44 * u
+        cv2.line(last, tuple(int(x) for x in far), tuple(int(x) for x in far + 60 * n),
+                 (120, 70, 30), 6)
+    for k in range(0, 50, 10):  # a head of two colours, as textured as hammer B's
+        a, b = g + k * u, g + (k + 10) * u
+        quad = np.array([a - 7 * n, b - 7 * n, b + 7 * n, a + 7 * n])
+        cv2.fillConvexPoly(last, np.rint(quad).astype(np.int32),
+                           (250, 220, 40) if k % 20 else (40, 60, 200))
+    return first, last, g
+
+
+@pytest.mark.parametrize("theta", [-90.0, -60.0, 10.0, 35.0, 100.0, 145.0])
+def test_outline_votes_peak_at_the_heads_axis(theta: float) -> None:
+    first, last, g = _head(theta, seed=int(theta) % 7)
+    votes = mining.outline_votes(first, last, g, radius=45.0, change=30.0, bins=90)
+    assert votes is not None and votes.shape == (90,)
+    assert votes.sum() == pytest.approx(1.0)
+    peak = (int(np.argmax(votes)) + 0.5) * 2.0  # degrees, mod 180
+    off = abs((peak - theta % 180.0 + 90.0) % 180.0 - 90.0)
+    assert off <= 3.0, (theta, peak)  # the long sides, not the head's ends or the handle
+
+
+def test_outline_votes_need_a_change_near_the_goal() -> None:
+    first, last, g = _head(-90.0)
+    assert mining.outline_votes(first, first, g, 45.0, 30.0, 90) is None  # nothing came
+    assert mining.outline_votes(first, last, np.array([5.0, 5.0]), 10.0, 30.0, 90) is None
+    with pytest.raises(ValueError, match="two"):
+        mining.outline_votes(first, last[:, :, 0], g, 45.0, 30.0, 90)
+
+
+def test_the_outline_gives_the_axis_and_the_pairs_are_the_fallback(
+        videos_with_images: list[data.PreparedVideo], videos: list[data.PreparedVideo]) -> None:
+    up = np.array([0.0, -1.0])  # where synth puts the head at the end, never read by mining
+    cfg = mining.MiningConfig().scaled(mining.scale_for(videos[0].size))  # as training does
+    outline = mining.find_goals(videos_with_images, cfg)["cam0"]
+    pairs = mining.find_goals(videos_with_images,
+                              dataclasses.replace(cfg, outline=False))["cam0"]
+    without_images = mining.find_goals(videos, cfg)["cam0"]
+    assert float(outline.direction @ up) > np.cos(np.radians(2)), outline.direction
+    np.testing.assert_allclose(pairs.direction, without_images.direction)
+    np.testing.assert_allclose(outline.point, pairs.point)  # the axis alone differs
+    assert float(pairs.direction @ up) < float(outline.direction @ up)  # the corners: 5-7 deg
 
 
 @pytest.mark.parametrize("n,k", [(0, 3), (1, 1), (40, 0), (40, 7), (40, 40), (1000, 50)])
