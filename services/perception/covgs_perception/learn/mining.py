@@ -30,7 +30,7 @@ Definitions (one camera; ``t`` a kept frame, ``T`` the video's last frame; pixel
   of lines through pairs of movers' final positions that pass by ``g``, voted by the frames of
   the final approach (``axis_from`` to ``axis_until`` of each video). That vote hangs on the
   few corners tracked to the end: with 4 demonstrations a hammer it came out up to 38 degrees
-  off, the outline within 1.4 on the same 28 views (session 42).
+  off, the outline within 1.3 on the same 28 views (session 42).
 
 Convention: ``u`` points from the target towards the tool side (up the hammer's head); the
 target line lies along ``-u`` from ``g``.
@@ -264,11 +264,29 @@ def _direction(splits: list[tuple[PreparedVideo, list[Split]]], g: np.ndarray,
             np.add.at(seen, (ang / np.pi * bins).astype(np.int64) % bins, 1.0)
         seen = seen + 0.5 * (np.roll(seen, 1) + np.roll(seen, -1))
         per_obj[v.hammer] += seen / max(float(seen.sum()), 1.0)  # each demo counts once
-    # every object's demonstrations must agree: the geometric mean over objects
     stack = np.stack([per_obj[o] / max(1, sum(v.hammer == o for v, _ in splits))
                       for o in objects])
-    score = np.exp(np.log(stack + 1e-6).mean(0))
-    angle = (int(np.argmax(score)) + 0.5) / bins * np.pi
+    return _peak_direction(_agreement(stack), refine=False)
+
+
+def _agreement(stack: np.ndarray) -> np.ndarray:
+    """Every object's demonstrations must agree: the geometric mean of the objects' vote
+    histograms. (objects, bins) -> (bins,)."""
+    return np.exp(np.log(stack + 1e-6).mean(0))
+
+
+def _peak_direction(score: np.ndarray, refine: bool) -> np.ndarray:
+    """The unit direction of a histogram's peak bin (bins over 180 degrees), with
+    ``refine`` moved between bins to the vertex of the parabola through it and its
+    neighbours."""
+    bins = len(score)
+    i = int(np.argmax(score))
+    shift = 0.0
+    if refine:
+        left, mid, right = score[(i - 1) % bins], score[i], score[(i + 1) % bins]
+        curve = left - 2.0 * mid + right
+        shift = 0.5 * (left - right) / curve if curve < 0 else 0.0
+    angle = (i + 0.5 + shift) / bins * np.pi
     return np.array([np.cos(angle), np.sin(angle)])
 
 
@@ -350,15 +368,8 @@ def _outline_direction(videos: list[PreparedVideo], g: np.ndarray, cfg: MiningCo
             per_obj[v.hammer].append(votes)
     if any(not per_obj[o] for o in objects):
         return None
-    stack = np.stack([np.mean(per_obj[o], axis=0) for o in objects])
-    score = np.exp(np.log(stack + 1e-6).mean(0))
-    bins = cfg.angle_bins
-    i = int(np.argmax(score))
-    left, mid, right = score[(i - 1) % bins], score[i], score[(i + 1) % bins]
-    curve = left - 2.0 * mid + right  # the parabola through the peak and its neighbours
-    shift = 0.5 * (left - right) / curve if curve < 0 else 0.0
-    angle = (i + 0.5 + shift) / bins * np.pi
-    return np.array([np.cos(angle), np.sin(angle)])
+    return _peak_direction(_agreement(np.stack([np.mean(per_obj[o], axis=0) for o in objects])),
+                           refine=True)
 
 
 def _along(p: np.ndarray, g: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
