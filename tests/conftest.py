@@ -87,3 +87,17 @@ def router() -> Iterator[RouterHandle]:
 @pytest.fixture
 def bus_args(router: RouterHandle) -> SessionArgs:
     return router.args()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _suite_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """The suite's data preparations (and its child processes': they inherit the environment)
+    go to a cache of its own: with the default, every run of the suite left its trainings'
+    preparations in the user's ``~/.cache/covgs/learn``."""
+    before = os.environ.get("COVGS_CACHE")
+    os.environ["COVGS_CACHE"] = str(tmp_path_factory.mktemp("covgs-cache"))
+    yield
+    if before is None:
+        os.environ.pop("COVGS_CACHE", None)
+    else:
+        os.environ["COVGS_CACHE"] = before
