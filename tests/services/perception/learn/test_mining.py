@@ -12,26 +12,25 @@ from covgs_shared import judge
 from synth import SynthDataset
 
 
-@pytest.fixture(scope="module")
-def videos(tmp_path_factory: pytest.TempPathFactory) -> list[data.PreparedVideo]:
-    cache = str(tmp_path_factory.mktemp("cache"))
+def _prepared(cache: str, line_images: bool) -> list[data.PreparedVideo]:
+    """Three demonstrations each of hammers A and B in the synthetic scene."""
     out: list[data.PreparedVideo] = []
     for i, h in enumerate("AB"):
         ds = data.open_dataset(SynthDataset(h, 3, length=32, seed=i))
-        out += data.prepare_dataset(ds, i, data.PrepConfig(96, 16, 2, 2, (4, 3)), cache)
+        cfg = data.PrepConfig(96, 16, 2, 2, (4, 3), line_images=line_images)
+        out += data.prepare_dataset(ds, i, cfg, cache)
     return out
+
+
+@pytest.fixture(scope="module")
+def videos(tmp_path_factory: pytest.TempPathFactory) -> list[data.PreparedVideo]:
+    return _prepared(str(tmp_path_factory.mktemp("cache")), line_images=False)
 
 
 @pytest.fixture(scope="module")
 def videos_with_images(tmp_path_factory: pytest.TempPathFactory) -> list[data.PreparedVideo]:
     """The same scenes prepared with their line images (what the outline reads)."""
-    cache = str(tmp_path_factory.mktemp("cache"))
-    out: list[data.PreparedVideo] = []
-    for i, h in enumerate("AB"):
-        ds = data.open_dataset(SynthDataset(h, 3, length=32, seed=i))
-        out += data.prepare_dataset(ds, i, data.PrepConfig(96, 16, 2, 2, (4, 3),
-                                                           line_images=True), cache)
-    return out
+    return _prepared(str(tmp_path_factory.mktemp("cache")), line_images=True)
 
 
 def test_config_validation_names_the_field() -> None:
