@@ -175,7 +175,7 @@ class TrainConfig:
     label_outline: bool = True  # agreement: the goal axis from the tool's outline at the end
     # of each demonstration (MiningConfig.outline; needs line_pixels' line images, else and
     # with False: from pairs of tracked corners). With 4 demonstrations a hammer the corners'
-    # axis came out up to 38 degrees off, the outline's within 1.4 (session 42, README)
+    # axis came out up to 38 degrees off, the outline's within 1.3 (session 42, README)
     tool_frame_share: float = 0.0  # agreement: this share of each order step's frame pairs is
     # drawn from the frames with a tool label of any kind (PP tool, LL tool line or its
     # unpaired ends), an object picked uniformly first (_draw_refs); the rest uniformly from all
