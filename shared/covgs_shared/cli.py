@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "perception": ("covgs_perception.__main__:main", "run the perception service"),
     "train": ("covgs_perception.learn.cli:train_main", "train a task function locally"),
     "model": ("covgs_perception.learn.model_cli:main", "show a model file, or merge model files"),
+    "cache": ("covgs_perception.learn.cache_cli:main", "list or prune the training preparation cache"),
     "eval": ("covgs_shared.cli:eval_main", "evaluate selection or robot trials"),
     "controller": ("covgs_controller.__main__:main", "run the UVS controller service"),
     "trainer": ("covgs_trainer.__main__:main", "run the trainer REST service"),

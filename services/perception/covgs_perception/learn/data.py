@@ -366,6 +366,7 @@ def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
     or read from the cache."""
     folder = _cache_folder(opened, cfg, cache_dir)
     folder.mkdir(parents=True, exist_ok=True)
+    os.utime(folder)  # marks the entry as used, for `covgs cache prune --older-than/--max-gb`
     extractor = FeatureExtractor(cfg.max_keypoints, cfg.patch_size, grid=cfg.grid,
                                  fine=cfg.fine_grid, context=cfg.context)
     cams = [c.name for c in opened.ds.cameras]
