@@ -25,6 +25,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import struct
+import zipfile
 from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -398,11 +400,45 @@ def prepare_dataset(opened: OpenedDataset, index: int, cfg: PrepConfig,
             videos.append(PreparedVideo(
                 dataset=index, episode=int(ep.index), camera=cam, hammer=str(ep.hammer),
                 size=size_of[cam], xy=z["xy"], xy_next=z["xy_next"], xy_final=z["xy_final"],
-                count=z["count"], desc=z["desc"], patches=z["patches"], frame=z["frame"],
-                length=int(z["length"]), ok_next=z["ok_next"], ok_final=z["ok_final"],
-                dt_next=cfg.track_delta / float(opened.ds.fps),
-                line_images=np.load(lines[cam])["line_images"] if cfg.line_images else None))
+                count=z["count"], desc=z["desc"], patches=npz_member(files[cam], "patches"),
+                frame=z["frame"], length=int(z["length"]), ok_next=z["ok_next"],
+                ok_final=z["ok_final"], dt_next=cfg.track_delta / float(opened.ds.fps),
+                line_images=(npz_member(lines[cam], "line_images") if cfg.line_images
+                             else None)))
     return videos
+
+
+def npz_member(path: Path, name: str) -> np.ndarray:
+    """Array ``name`` of the ``.npz`` at ``path``, mapped read-only from the file where
+    ``np.savez`` stored it uncompressed (else read whole, as ``np.load`` does).
+
+    The patches are nine tenths of a preparation (35 of 37 MB a video of the full preset):
+    reading them whole took each ensemble member 25 s of its start, and each member held its
+    own copy of all of them, where a step reads a few frames'. Mapped, the members share the
+    page cache's one copy and read only what they index."""
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo(f"{name}.npy")
+    if info.compress_type != zipfile.ZIP_STORED:
+        return np.asarray(np.load(path)[name])
+    with open(path, "rb") as f:
+        f.seek(info.header_offset)
+        local = f.read(30)  # the local file header; its name and extra field lengths may
+        # differ from the central directory's (zip64 extras), so they are read here
+        if local[:4] != b"PK\x03\x04":
+            raise ValueError(f"{path}: no local zip header for {name}.npy")
+        name_len, extra_len = struct.unpack("<HH", local[26:30])
+        f.seek(info.header_offset + 30 + name_len + extra_len)
+        version = np.lib.format.read_magic(f)
+        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read(f)
+        offset = f.tell()
+    if dtype.hasobject:
+        raise ValueError(f"{path}: {name} holds Python objects")
+    if int(np.prod(shape)) == 0:
+        return np.zeros(shape, dtype)
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape,
+                     order="F" if fortran else "C")
 
 
 def _save(path: Path, **arrays: Any) -> None:

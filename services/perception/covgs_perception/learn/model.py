@@ -372,7 +372,10 @@ def _members(fn: TaskFunction) -> list[TaskFunction]:
 def line_image_tensor(small: np.ndarray) -> torch.Tensor:
     """A :func:`~covgs_perception.learn.features.line_image` as the network reads it:
     (h, w, 3) uint8 -> (3, h, w) float32 in [-0.5, 0.5] (the patches' scaling)."""
-    return torch.from_numpy(np.ascontiguousarray(small)).permute(2, 0, 1).float() / 255.0 - 0.5
+    # a prepared video's images are mapped read-only (data.npz_member), which torch refuses
+    # to wrap without a warning: copied then, as a strided one is
+    small = np.require(small, requirements=["C", "W"])
+    return torch.from_numpy(small).permute(2, 0, 1).float() / 255.0 - 0.5
 
 
 def feature_tensors(feats: Features

@@ -57,3 +57,24 @@ def test_nearest_within_equals_the_all_pairs_search() -> None:
         np.testing.assert_array_equal(data.nearest_within(xy, pts, radius), want)
     assert (data.nearest_within(np.zeros((3, 2), np.float32), np.zeros((0, 2), np.float32),
                                 1.0) == -1).all()
+
+
+def test_npz_members_are_mapped_where_stored_and_read_where_compressed(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    arrays = {"patches": rng.integers(0, 255, (5, 7, 4, 4, 6), dtype=np.uint8),
+              "xy": rng.normal(size=(5, 7, 2)).astype(np.float32),
+              "fortran": np.asfortranarray(rng.normal(size=(3, 4))),
+              "length": np.asarray(42), "empty": np.zeros((0, 2), np.int64)}
+    stored, packed = tmp_path / "ep0000_cam0.npz", tmp_path / "ep0001_cam0.npz"
+    np.savez(stored, **arrays)
+    np.savez_compressed(packed, **arrays)
+    for name, want in arrays.items():
+        for path in (stored, packed):
+            got = data.npz_member(path, name)
+            assert got.shape == want.shape and got.dtype == want.dtype, (path.name, name)
+            np.testing.assert_array_equal(got, want)
+    mapped = data.npz_member(stored, "patches")
+    assert isinstance(mapped, np.memmap) and not mapped.flags.writeable
+    assert not isinstance(data.npz_member(packed, "patches"), np.memmap)
+    with pytest.raises(KeyError):
+        data.npz_member(stored, "missing")
