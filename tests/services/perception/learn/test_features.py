@@ -7,6 +7,7 @@ from covgs_perception.learn.features import (
     desc_bits,
     extract_context,
     extract_patches,
+    grid_order,
     motion_feature,
     positions_before,
 )
@@ -121,3 +122,52 @@ def test_no_keypoint_on_the_excluded_pixels_and_the_budget_goes_elsewhere() -> N
     assert len(masked) > (plain.xy[:, 0] >= w // 2).sum()  # the left half's quota moved right
     with pytest.raises(ValueError, match="exclude"):
         ex(img, np.zeros((h, w + 1), bool))
+
+
+def _grid_order_by_loop(xy: np.ndarray, resp: np.ndarray, size: tuple[int, int],
+                        grid: tuple[int, int], k: int, fill: bool = True) -> np.ndarray:
+    """grid_order as its definition reads: walk the keypoints strongest first, counting per
+    tile (the vectorised one must give the same indices, ties included)."""
+    (w, h), (gx, gy) = size, grid
+    per = max(1, k // (gx * gy))
+    seen: dict[tuple[int, int], int] = {}
+    first, rest = [], []
+    for i in np.argsort(-resp, kind="stable"):
+        t = (min(int(xy[i, 1] * gy // h), gy - 1), min(int(xy[i, 0] * gx // w), gx - 1))
+        (first if seen.get(t, 0) < per else rest).append(int(i))
+        seen[t] = seen.get(t, 0) + 1
+    return np.array((first + rest) if fill else first, np.int64)[:k]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_grid_order_equals_the_per_keypoint_walk(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = 3000
+    xy = (rng.random((n, 2)) * [640, 480]).astype(np.float32)
+    xy[:10] = [[639.9, 479.9]] * 10  # on the last tile's far edge
+    resp = rng.integers(0, 40, n).astype(np.float32)  # many ties
+    for grid, k, fill in (((16, 12), 800, True), ((32, 24), 768, False), ((1, 1), 5, True),
+                          ((7, 5), 10_000, True)):
+        got = grid_order(xy, resp, (640, 480), grid, k, fill=fill)
+        assert np.array_equal(got, _grid_order_by_loop(xy, resp, (640, 480), grid, k, fill))
+
+
+def test_patches_equal_pixel_by_pixel_indexing_at_the_borders() -> None:
+    """The windowed gather against indexing each pixel of the replicated-border image, for
+    colour and grey images and keypoints on and past the image's edges."""
+    rng = np.random.default_rng(3)
+    for shape in ((37, 53, 3), (37, 53), (20, 30, 6)):
+        img = rng.integers(0, 255, shape, np.uint8)
+        xy = np.concatenate([rng.random((40, 2)) * [53, 37],
+                             [[0, 0], [52.6, 36.6], [-4, 10], [60, -2]]]).astype(np.float32)
+        for size in (4, 16):
+            got = extract_patches(img, xy, size)
+            h, w = shape[:2]
+            c = np.rint(xy).astype(int)
+            off = np.arange(size) - size // 2
+            rows = np.clip(np.clip(c[:, 1], 0, h - 1)[:, None] + off, 0, h - 1)
+            cols = np.clip(np.clip(c[:, 0], 0, w - 1)[:, None] + off, 0, w - 1)
+            want = img[rows[:, :, None], cols[:, None, :]]
+            assert got.shape == (len(xy), size, size, *shape[2:])
+            assert np.array_equal(got, want) and got.flags.c_contiguous
+    assert extract_patches(img, np.zeros((0, 2), np.float32), 4).shape == (0, 4, 4, 6)
