@@ -3,7 +3,9 @@
 ``covgs bench selection``: PP and LL selection together on one 640x480 image for
 N = 50, 100, 200, 400 keypoints, and the growth exponent ``a`` of ``cost ~ N^a`` (a least
 squares fit of log time on log N). Timed twice: the selection from features on (node
-encoders, pruning, graph encoders), and with the ORB extraction. Without ``--model`` the model
+encoders, pruning, graph encoders), and with the ORB extraction. Also timed: the model's own
+run-time extraction (``run_keypoints`` with its ORB grid, what perception does to each camera
+image before it selects among at most ``run_nodes`` of them). Without ``--model`` the model
 is an untrained one of the default training configuration (its architecture, line pixels and
 ensemble size: what a trained default model costs). Each figure is the median of the repeats.
 """
@@ -76,7 +78,11 @@ def bench_selection(model: TaskModel, image: np.ndarray, ns: list[int], repeats:
         rows.append({"n": n, "n_found": len(feats), "select_ms": 1e3 * t_sel,
                      "fps": 1.0 / t_sel, "with_orb_ms": 1e3 * t_all, "fps_with_orb": 1.0 / t_all})
     found = [float(r["n_found"]) for r in rows]
-    return {"rows": rows,
+    run_ext = model.new_extractor()
+    run_feats = run_ext(image)
+    extraction = {"keypoints": len(run_feats), "run_keypoints": run_ext.max_keypoints,
+                  "extract_ms": 1e3 * _median_time(lambda: run_ext(image), repeats)}
+    return {"rows": rows, "run_time_extraction": extraction,
             "exponent": growth_exponent(found, [r["select_ms"] for r in rows]),
             "exponent_with_orb": growth_exponent(found, [r["with_orb_ms"] for r in rows])}
 
@@ -129,6 +135,10 @@ def main(argv: list[str] | None = None, prog: str = "covgs bench selection") -> 
     for r in res["rows"]:
         print(f"{r['n']:5d} {r['n_found']:5d} {r['select_ms']:10.2f} {r['fps']:7.1f} "
               f"{r['with_orb_ms']:9.2f} {r['fps_with_orb']:7.1f}")
+    ex = res["run_time_extraction"]
+    print(f"the model's run-time extraction: {ex['extract_ms']:.2f} ms an image "
+          f"({ex['keypoints']} keypoints: run_keypoints {ex['run_keypoints']} over the ORB "
+          "grid, and the fine tiles' extras)")
     if res["exponent"] is None:
         print(f"growth exponent: needs two or more --n; threads {a.threads}")
     else:

@@ -399,7 +399,7 @@ class TaskModel:
 
     def _configure(self) -> None:
         cfg = self.cfg
-        self.extractor = self._new_extractor()
+        self.extractor = self.new_extractor()
         self._extractors: dict[str, FeatureExtractor] = {"": self.extractor}
         self.sizes = PruneSizes(nodes=cfg.run_nodes, line_nodes=cfg.run_line_nodes,
                                 lines=cfg.run_lines, min_line_length=cfg.min_line_length,
@@ -421,7 +421,8 @@ class TaskModel:
         self.cfg = run_time_config(self.cfg, **values)
         self._configure()
 
-    def _new_extractor(self) -> FeatureExtractor:
+    def new_extractor(self) -> FeatureExtractor:
+        """The feature extractor of this model's run time (``run_keypoints``, its ORB grid)."""
         cfg = self.cfg
         return FeatureExtractor(cfg.run_keypoints, cfg.patch_size,
                                 grid=tuple(cfg.grid) if cfg.grid else None, fine=cfg.fine_grid,
@@ -439,7 +440,7 @@ class TaskModel:
         where no feature is taken (with ``self_mask`` on; the demonstrations show no robot,
         and the trained scorer mistook its grey flange and orange links for a hammer's head)."""
         if camera not in self._extractors:  # one each: the cameras run in parallel threads
-            self._extractors[camera] = self._new_extractor()
+            self._extractors[camera] = self.new_extractor()
         feats = self._extractors[camera](
             image, self_mask if self.cfg.self_mask > 0 else None)
         if self.cfg.line_pixels:

@@ -23,6 +23,8 @@ def test_selection_bench_writes_a_row_per_n(tmp_path: Path) -> None:
     assert [r["n"] for r in res["rows"]] == [30, 60]
     assert all(r["n_found"] > 0 and r["fps"] > 0 and r["with_orb_ms"] > 0 for r in res["rows"])
     assert isinstance(res["exponent"], float)
+    ex = res["run_time_extraction"]
+    assert ex["keypoints"] > 0 and ex["run_keypoints"] == 800 and ex["extract_ms"] > 0
     assert main(["--n", "30", "--repeats", "1", "--threads", "1", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["exponent"] is None
     assert main(["--n", "30", "--members", "0"]) == 2
