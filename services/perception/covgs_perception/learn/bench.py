@@ -149,6 +149,21 @@ def main(argv: list[str] | None = None, prog: str = "covgs bench selection") -> 
     return 0
 
 
+def training_breakdown(metrics: dict[str, float]) -> str:
+    """Where a training's time went, from its metrics: the shared preparation and each
+    ensemble member's run (its own data loading included), or a single run's data and steps."""
+    members = sorted((int(k.split("/")[0][6:]), v) for k, v in metrics.items()
+                     if k.startswith("member") and k.endswith("/train_seconds"))
+    if members:
+        prep = metrics.get("prep_seconds")
+        head = f"preparation {prep:.0f} s; " if prep is not None else ""
+        return head + "members " + ", ".join(f"{i}: {v:.0f} s" for i, v in members)
+    data_s = metrics.get("data_seconds")
+    if data_s is None:
+        return "(no breakdown in this model's metrics)"
+    return f"data {data_s:.0f} s, steps {metrics['train_seconds'] - data_s:.0f} s"
+
+
 def training_main(argv: list[str] | None = None, prog: str = "covgs bench training") -> int:
     """Time a full training run (data preparation included unless cached)."""
     from covgs_perception.learn.cli import add_train_args, run_training
@@ -166,4 +181,5 @@ def training_main(argv: list[str] | None = None, prog: str = "covgs bench traini
         total = time.monotonic() - t0
     print(f"training: {total:.1f}s wall ({total / 60:.1f} min) for {res.steps} steps on "
           f"{len(a.dataset)} datasets; target < 900 s")
+    print(f"  {training_breakdown(res.metrics)}")
     return 0

@@ -732,8 +732,9 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
                  f"({g.point[0]:.1f}, {g.point[1]:.1f}) px, axis direction "
                  f"({g.direction[0]:.3f}, {g.direction[1]:.3f})")
     n_obj = len(pool.by_object)
+    data_seconds = time.monotonic() - t_start
     _log(cb, f"{len(pool.refs)} training frames from {len(videos)} videos, "
-             f"objects {sorted(pool.by_object)}; data ready in {time.monotonic() - t_start:.1f}s")
+             f"objects {sorted(pool.by_object)}; data ready in {data_seconds:.1f}s")
 
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
@@ -815,6 +816,7 @@ def train(config: TrainConfig, datasets: list[Any], out: str | Path,
 
     metrics = _final_metrics(history)
     metrics["train_seconds"] = time.monotonic() - t_start
+    metrics["data_seconds"] = data_seconds  # of train_seconds: preparation or cache, mining
     info = new_info({"config": config.to_dict(), "datasets": [o.hash for o in opened],
                      "dataset_names": [o.name for o in opened], "metrics": metrics,
                      "objects": sorted(pool.by_object)})
@@ -868,6 +870,7 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
     # run uses too (a temporary one prepared the 30 demonstrations anew every run, 2 min)
     cache = config.cache_dir or str(data.cache_root(None))
     _prepare_in_parallel(paths, dataclasses.replace(config, cache_dir=cache), cb)
+    prep_seconds = time.monotonic() - t_start
     base = dataclasses.replace(config, ensemble=1, cache_dir=cache, prep_workers=1)
     m = config.ensemble
     ctx = multiprocessing.get_context("spawn")
@@ -902,7 +905,7 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
                                         datasets, _member_out(out, i), mcb, member_ckpt(i),
                                         resume).metrics)
             progress(i, config.steps)  # (a member resumed when already done reports none)
-        return _merge_members(config, out, member_metrics, cb, t_start)
+        return _merge_members(config, out, member_metrics, cb, t_start, prep_seconds)
     with ctx.Manager() as mgr, ProcessPoolExecutor(min(m, config.ensemble_workers),
                                                    mp_context=ctx) as ex:
         events, stop = mgr.Queue(), mgr.Event()
@@ -934,7 +937,7 @@ def _train_ensemble(config: TrainConfig, datasets: list[Any], out: Path,
         member_metrics = [f.result() for f in futs]
         for i in range(m):  # a member resumed when already done reports no progress
             progress(i, config.steps)
-    return _merge_members(config, out, member_metrics, cb, t_start)
+    return _merge_members(config, out, member_metrics, cb, t_start, prep_seconds)
 
 
 def _member_progress(progress: Callable[[int, int], None], i: int, step: int, total: int
@@ -947,8 +950,10 @@ def _member_log(cb: TrainCallbacks | None, i: int, line: str) -> None:
 
 
 def _merge_members(config: TrainConfig, out: Path, member_metrics: list[dict[str, float]],
-                   cb: TrainCallbacks | None, t_start: float) -> TrainResult:
-    """The members' files -> one ensemble model file at ``out`` (the members' removed)."""
+                   cb: TrainCallbacks | None, t_start: float, prep_seconds: float
+                   ) -> TrainResult:
+    """The members' files -> one ensemble model file at ``out`` (the members' removed).
+    ``prep_seconds``: the shared preparation's part of the run, before the members started."""
     m = len(member_metrics)
     members = [load_model(_member_out(out, i)) for i in range(m)]
     model = ensemble(members)
@@ -956,6 +961,7 @@ def _merge_members(config: TrainConfig, out: Path, member_metrics: list[dict[str
     for i, mm in enumerate(member_metrics):
         metrics.update({f"member{i}/{k}": v for k, v in mm.items() if not k.startswith("member")})
     metrics["train_seconds"] = time.monotonic() - t_start
+    metrics["prep_seconds"] = prep_seconds
     model.info = new_info({"config": config.to_dict(), "datasets": members[0].info["datasets"],
                            "dataset_names": members[0].info["dataset_names"],
                            "metrics": metrics, "objects": members[0].info["objects"],

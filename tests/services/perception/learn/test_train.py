@@ -206,6 +206,9 @@ def test_an_ensemble_trains_its_members_in_processes_and_resumes(tmp_path: Path,
     assert seen[-1] == (4, 4)  # the members' mean step
     assert any(line.startswith("[member 1]") for line in logs)
     assert "member1/train_seconds" in res.metrics
+    # the shared preparation's part of the run, and each member's own data loading
+    assert 0 <= res.metrics["prep_seconds"] <= res.metrics["train_seconds"]
+    assert 0 < res.metrics["member1/data_seconds"] <= res.metrics["member1/train_seconds"]
     model = load_model(res.model_path)
     assert len(model.info["members"]) == 2 and model.info["config"]["ensemble"] == 2
     assert [p.name for p in tmp_path.iterdir() if "member" in p.name and p.suffix == ".pt"] == []
