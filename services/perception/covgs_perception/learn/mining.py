@@ -85,6 +85,9 @@ class MiningConfig:
     # face shows several features, and only those tracked to the end are labelled; the rest
     # would be negatives of the same physical point (hammer B: 13% of its face labelled)
     tool_spread_motion_px: float = 2.0
+    tool_ignore_px: float = 0.0  # the features this near a PP tool label that move with it
+    # and are not labelled are left out of the tool's cross-entropy (FrameLabels.tool_ignore)
+    # instead of counting as its negatives; 0: every unlabelled feature is a negative
 
     def __post_init__(self) -> None:
         for name in ("move_px", "static_px", "goal_px", "tool_px", "axis_px", "axis_len_px",
@@ -93,7 +96,8 @@ class MiningConfig:
                 raise ValueError(f"MiningConfig.{name} must be positive")
         if not 0.0 <= self.axis_from < self.axis_until <= 1.0:
             raise ValueError("MiningConfig needs 0 <= axis_from < axis_until <= 1")
-        for name in ("tool_min_speed", "tool_spread_px", "tool_spread_motion_px"):
+        for name in ("tool_min_speed", "tool_spread_px", "tool_spread_motion_px",
+                     "tool_ignore_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"MiningConfig.{name} must be >= 0")
         if not self.outline_change > 0:
@@ -112,7 +116,7 @@ class MiningConfig:
 
 PIXEL_FIELDS = ("move_px", "goal_px", "tool_px", "tool_slack_px", "axis_px", "target_axis_px",
                 "axis_len_px", "target_len_px", "rigid_px", "rigid_match_px", "tool_spread_px",
-                "tool_spread_motion_px", "outline_px")
+                "tool_spread_motion_px", "outline_px", "tool_ignore_px")
 
 
 def scale_for(size: tuple[int, int]) -> float:
@@ -139,8 +143,12 @@ class FrameLabels:
     parallel to the axis, and a head with few trackable corners (hammer A) rarely has two;
     on their own they still tell the line role's node scorer where the head is.
 
-    Shapes: tool, target, tool_line_nodes (m,) int; tool_lines, target_lines (L, 2) int,
-    sorted within a row.
+    ``tool_ignore`` are the unlabelled features near a PP tool label that move with it
+    (``MiningConfig.tool_ignore_px``): most lie on the same physical point or next to it, so
+    they are neither the tool's positives nor its negatives.
+
+    Shapes: tool, target, tool_line_nodes, tool_ignore (m,) int; tool_lines, target_lines
+    (L, 2) int, sorted within a row.
     """
 
     tool: np.ndarray
@@ -148,6 +156,7 @@ class FrameLabels:
     tool_lines: np.ndarray
     target_lines: np.ndarray
     tool_line_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    tool_ignore: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def _movers_static(v: PreparedVideo, t: int, cfg: MiningConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -423,14 +432,17 @@ def _speed(v: PreparedVideo, t: int) -> np.ndarray:
     return d * (MOTION_DT / v.dt_next) / scale_for(v.size)
 
 
-def _spread(v: PreparedVideo, t: int, tool: np.ndarray, cfg: MiningConfig) -> np.ndarray:
-    """``tool`` and the features of frame ``t`` within ``tool_spread_px`` of one of them whose
-    motion to ``t + Delta`` is within ``tool_spread_motion_px`` of that one's (the same rigid
-    part; a feature whose track to the next frame is lost does not join). -> sorted indices."""
+def _spread(v: PreparedVideo, t: int, tool: np.ndarray, cfg: MiningConfig,
+            radius: float | None = None) -> np.ndarray:
+    """``tool`` and the features of frame ``t`` within ``radius`` (default
+    ``tool_spread_px``) of one of them whose motion to ``t + Delta`` is within
+    ``tool_spread_motion_px`` of that one's (the same rigid part; a feature whose track to
+    the next frame is lost does not join). -> sorted indices."""
     n = int(v.count[t])
     xy = v.xy[t, :n].astype(np.float64)
     disp = np.where(v.ok_next[t, :n, None], v.xy_next[t, :n] - v.xy[t, :n], np.nan)
-    near = np.linalg.norm(xy[:, None] - xy[tool][None], axis=-1) <= cfg.tool_spread_px
+    r = cfg.tool_spread_px if radius is None else radius
+    near = np.linalg.norm(xy[:, None] - xy[tool][None], axis=-1) <= r
     with np.errstate(invalid="ignore"):
         along = np.linalg.norm(disp[:, None] - disp[tool][None], axis=-1) \
             <= cfg.tool_spread_motion_px
@@ -472,6 +484,9 @@ def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
         tool, on_tool = tool[fast[tool]], on_tool[fast[on_tool]]
     if cfg.tool_spread_px > 0 and len(tool):
         tool = _spread(v, t, tool, cfg)
+    ignore = np.zeros(0, np.int64)
+    if cfg.tool_ignore_px > 0 and len(tool):
+        ignore = np.setdiff1d(_spread(v, t, tool, cfg, cfg.tool_ignore_px), tool)
     tl = _pairs(on_tool, xf, min_line_length)
     if len(tl):  # the line itself ends parallel to the axis, not just its two points near it
         d = xf[tl[:, 1]] - xf[tl[:, 0]]
@@ -485,4 +500,4 @@ def frame_labels(v: PreparedVideo, t: int, goal: Goal, min_line_length: float,
         cos = np.abs(d @ u) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
         gl = gl[cos >= np.cos(np.radians(cfg.parallel_deg))]
     return FrameLabels(np.sort(tool).astype(np.int64), np.sort(target).astype(np.int64),
-                       tl, gl, np.sort(on_tool).astype(np.int64))
+                       tl, gl, np.sort(on_tool).astype(np.int64), ignore.astype(np.int64))

@@ -189,6 +189,10 @@ class TrainConfig:
     # demonstrations' truth, frames with them A 35% (3.8% with a line label), C 73% (43%),
     # 82% and 97% of them on the head. Validation, two seed pairs against "off": A's LL
     # 9.6 -> 24.6% and 1.6 -> 9.7%, mean LL over A-C 47.9 -> 47.6% and 39.8 -> 50.2% (README)
+    label_ignore_px: float = 0.0  # agreement: the unlabelled features within this of a PP
+    # tool label that move with it (MiningConfig.tool_ignore_px, given for 640 x 480) are left
+    # out of the tool's cross-entropy, not counted as its negatives; 0: off. Of hammer B's
+    # face, 30 features a labelled frame, 13 are labelled: the rest were negatives
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
@@ -257,6 +261,7 @@ class TrainConfig:
         need(self.label_min_speed >= 0, "label_min_speed", "must be >= 0")
         need(0.0 <= self.tool_frame_share <= 1.0, "tool_frame_share", "must be in [0, 1]")
         need(self.label_spread_px >= 0, "label_spread_px", "must be >= 0")
+        need(self.label_ignore_px >= 0, "label_ignore_px", "must be >= 0")
         need(self.label_axis_len_px > 0, "label_axis_len_px", "must be positive")
         need(self.lr_schedule in LR_SCHEDULES, "lr_schedule", f"must be one of {LR_SCHEDULES}")
         need(0.0 <= self.lr_final <= 1.0, "lr_final", "must be in [0, 1]")
@@ -382,6 +387,7 @@ def training_pool(config: TrainConfig, videos: list[data.PreparedVideo]) -> _Poo
              else mining.scale_for(videos[0].size))
         mcfg_px = dataclasses.replace(
             mining.MiningConfig(tool_spread_px=config.label_spread_px,
+                                tool_ignore_px=config.label_ignore_px,
                                 axis_len_px=config.label_axis_len_px,
                                 outline=config.label_outline).scaled(f),
             tool_min_speed=config.label_min_speed)
@@ -448,10 +454,11 @@ def _subsample(v: data.PreparedVideo, t: int, labels: mining.FrameLabels | None,
         return keep, None
     where = np.full(c, -1, np.int64)
     where[keep] = np.arange(len(keep))
+    ignore = where[labels.tool_ignore]  # need not be kept: -1 where left out
     return keep, mining.FrameLabels(where[labels.tool], where[labels.target],
                                     np.sort(where[labels.tool_lines], axis=1),
                                     np.sort(where[labels.target_lines], axis=1),
-                                    where[labels.tool_line_nodes])
+                                    where[labels.tool_line_nodes], ignore[ignore >= 0])
 
 
 def mine_instances(spec: ConstraintSpec, struct: Any, fr: dict[str, Any], k: int,
@@ -503,13 +510,18 @@ def mine_instances(spec: ConstraintSpec, struct: Any, fr: dict[str, Any], k: int
     return inst[np.argsort(cost, kind="stable")[:k]]
 
 
-def _multi_positive_ce(scores: torch.Tensor, positive: np.ndarray) -> torch.Tensor | None:
+def _multi_positive_ce(scores: torch.Tensor, positive: np.ndarray,
+                       ignore: np.ndarray | None = None) -> torch.Tensor | None:
     """``-log sum_{i in P} softmax(scores)_i``: the selection puts its mass on any of the
-    positives (the demonstration marks a few features of one physical point). None without
-    positives. (K,), (K,) bool -> ()."""
+    positives (the demonstration marks a few features of one physical point). The entries of
+    ``ignore`` that are not positive are left out of the softmax (neither positives nor
+    negatives). None without positives. (K,), (K,) bool, (K,) bool -> ()."""
     if not positive.any() or len(scores) < 2:
         return None
     pos = torch.as_tensor(positive)
+    if ignore is not None and ignore.any():
+        keep = torch.as_tensor(positive | ~ignore)
+        return torch.logsumexp(scores[keep], 0) - torch.logsumexp(scores[pos], 0)
     return torch.logsumexp(scores, 0) - torch.logsumexp(scores[pos], 0)
 
 
@@ -564,12 +576,13 @@ def _with_positives(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns
 
 def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: torch.Tensor,
                  xy: np.ndarray, cand: Candidates, parts: list[np.ndarray],
-                 image: torch.Tensor | None = None, line_nodes: np.ndarray | None = None
-                 ) -> list[torch.Tensor]:
+                 image: torch.Tensor | None = None, line_nodes: np.ndarray | None = None,
+                 tool_ignore: np.ndarray | None = None) -> list[torch.Tensor]:
     """The node scorer over every feature of the frame, and the line scorer over the frame's
     candidate and positive lines, each towards the demonstration's parts. ``line_nodes``
     (m,) are more positives of the tool's line role's node scorer (the features that end on
-    the goal axis, unpaired; which frames have them is ``TrainConfig.label_line_nodes``)."""
+    the goal axis, unpaired; which frames have them is ``TrainConfig.label_line_nodes``).
+    ``tool_ignore`` (m,) are left out of a point tool role's cross-entropy."""
     losses = []
     for r, (g, pos) in enumerate(zip(fn.struct.groups, parts, strict=True)):
         more = line_nodes if r == 0 and len(g) == 2 else None
@@ -579,7 +592,11 @@ def _part_losses(fn: TaskFunction, h0: torch.Tensor, coords: torch.Tensor, ns: t
         node_pos[np.unique(pos)] = True
         if more is not None:
             node_pos[more] = True
-        ce = _multi_positive_ce(ns[:, r], node_pos)
+        ignore = None
+        if r == 0 and len(g) == 1 and tool_ignore is not None and len(tool_ignore):
+            ignore = np.zeros(len(xy), bool)
+            ignore[tool_ignore] = True
+        ce = _multi_positive_ce(ns[:, r], node_pos, ignore)
         if ce is not None:
             losses.append(ce)
         if len(g) == 2 and len(pos):
@@ -635,12 +652,16 @@ def _agreement_frame(fn: TaskFunction, fr: dict[str, Any], h0: torch.Tensor, ns:
         return None
     b, z = fn.score(h0, fr["coords"], cand)
     positive = _is_positive(cand.inst, fn.struct, parts)
-    full = _multi_positive_ce(b, positive)
-    part = _multi_positive_ce(cand.part, positive)
+    ignore = None
+    g0 = fn.struct.groups[0]
+    if len(g0) == 1 and len(labels.tool_ignore):  # a point tool next to the labelled ones
+        ignore = np.isin(cand.inst[:, g0[0]], labels.tool_ignore)
+    full = _multi_positive_ce(b, positive, ignore)
+    part = _multi_positive_ce(cand.part, positive, ignore)
     if full is None or part is None:
         return None
     node = _part_losses(fn, h0, fr["coords"], ns, fr["xy"], cand, parts, fr["image"],
-                        labels.tool_line_nodes)
+                        labels.tool_line_nodes, labels.tool_ignore)
     top = int(torch.argmax(b))
     return {"b": b, "z": z, "zbar": objectives.expected_embedding(b, z),
             "full": {"total": full}, "part": {"total": part},

@@ -215,6 +215,34 @@ def test_tool_labels_spread_to_features_moving_with_them(
         mining.MiningConfig(tool_spread_px=-1.0)
 
 
+def test_tool_ignore_holds_the_unlabelled_features_near_a_tool_label_moving_with_it(
+        videos: list[data.PreparedVideo]) -> None:
+    goals = mining.find_goals(videos)
+    cfg = mining.MiningConfig(tool_ignore_px=6.0, tool_spread_motion_px=1.0)  # 320 x 240
+    seen = 0
+    for v in videos:
+        for t in range(int(0.8 * v.n_frames)):
+            base = mining.frame_labels(v, t, goals[v.camera], 12.0)
+            lab = mining.frame_labels(v, t, goals[v.camera], 12.0, cfg)
+            np.testing.assert_array_equal(lab.tool, base.tool)  # the labels stay as they were
+            assert len(base.tool_ignore) == 0  # off by default
+            if not len(lab.tool):
+                assert len(lab.tool_ignore) == 0
+                continue
+            assert not np.isin(lab.tool_ignore, lab.tool).any()
+            xy, nxt = v.xy[t], v.xy_next[t]
+            n = int(v.count[t])
+            near = np.linalg.norm(xy[:n, None] - xy[lab.tool][None], axis=-1) <= 6.0
+            along = np.linalg.norm((nxt[:n, None] - xy[:n, None])
+                                   - (nxt[lab.tool] - xy[lab.tool])[None], axis=-1) <= 1.0
+            want = np.where((near & along & v.ok_next[t, :n, None]).any(1))[0]
+            np.testing.assert_array_equal(lab.tool_ignore, np.setdiff1d(want, lab.tool))
+            seen += len(lab.tool_ignore)
+    assert seen > 0
+    with pytest.raises(ValueError, match="tool_ignore_px"):
+        mining.MiningConfig(tool_ignore_px=-1.0)
+
+
 def test_tool_line_nodes_hold_the_line_ends_and_more_frames(
         videos: list[data.PreparedVideo]) -> None:
     goals = mining.find_goals(videos)

@@ -15,7 +15,9 @@ from covgs_perception.learn.train import (
     TrainConfig,
     TrainingStopped,
     _clip,
+    _multi_positive_ce,
     _part_losses,
+    _subsample,
     augment_patches,
     lr_factor,
     train,
@@ -41,6 +43,7 @@ BAD_VALUES = [
     ("average_from", {"average_from": 1.0}),
     ("average_decay", {"average_decay": 1.0}),
     ("tool_frame_share", {"tool_frame_share": 1.5}),
+    ("label_ignore_px", {"label_ignore_px": -1.0}),
 ]
 
 
@@ -311,6 +314,53 @@ def test_tool_line_nodes_train_the_line_roles_node_scorer() -> None:
     torch.testing.assert_close(more[0], expected)  # the tool role comes first
     more[0].backward()  # it reaches the node scorer
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in fn.parameters())
+
+
+def test_ignored_entries_are_neither_positives_nor_negatives() -> None:
+    scores = torch.tensor([2.0, 0.5, 1.0, -1.0, 3.0])
+    positive = np.array([True, False, False, False, False])
+    ignore = np.array([True, False, True, False, True])  # a positive stays one
+    got = _multi_positive_ce(scores, positive, ignore)
+    assert got is not None
+    keep = [0, 1, 3]
+    torch.testing.assert_close(got, torch.logsumexp(scores[keep], 0) - scores[0])
+    plain = _multi_positive_ce(scores, positive)
+    assert plain is not None and float(got) < float(plain)  # fewer competitors
+    torch.testing.assert_close(_multi_positive_ce(scores, positive, np.zeros(5, bool)), plain)
+
+
+def test_the_point_tool_roles_ignored_features_leave_its_node_term() -> None:
+    torch.manual_seed(0)
+    fn = TaskFunction("point_to_point")
+    g = np.random.default_rng(0)
+    n = 12
+    patches = torch.as_tensor(g.integers(0, 255, (n, 16, 16, 3)).astype(np.uint8))
+    bits = torch.as_tensor(g.choice([-1.0, 1.0], (n, 256)).astype(np.float32))
+    xy = g.uniform(0, 320, (n, 2))
+    coords = torch.as_tensor((xy / 160 - 1).astype(np.float32))
+    h0, ns = fn.node_inputs(patches, bits, coords)
+    cand = fn.candidates(h0, coords, ns, xy, PruneSizes(nodes=n, lines=16, min_line_length=1.0))
+    parts = [np.array([[2]]), np.array([[7]])]
+    out = _part_losses(fn, h0, coords, ns, xy, cand, parts, tool_ignore=np.array([4, 5]))
+    keep = [i for i in range(n) if i not in (4, 5)]
+    torch.testing.assert_close(out[0], torch.logsumexp(ns[keep, 0], 0) - ns[2, 0])
+    torch.testing.assert_close(out[1], torch.logsumexp(ns[:, 1], 0) - ns[7, 1])  # target: all
+
+
+def test_the_subsample_keeps_the_labels_and_maps_the_ignored_it_kept(cache_dir: str) -> None:
+    from covgs_perception.learn import data, mining
+
+    v = data.prepare_dataset(data.open_dataset(SynthDataset("A", 1, length=16, seed=0)), 0,
+                             data.PrepConfig(96, 16, 2, 2, (4, 3)), cache_dir)[0]
+    c = int(v.count[0])
+    ignore = np.arange(10, c, 2)
+    lab = mining.FrameLabels(np.array([3, 4]), np.array([7]), np.zeros((0, 2), np.int64),
+                             np.zeros((0, 2), np.int64), tool_ignore=ignore)
+    keep, sub = _subsample(v, 0, lab, c // 2, np.random.default_rng(0))
+    assert keep is not None and sub is not None and len(keep) == c // 2
+    np.testing.assert_array_equal(keep[sub.tool], [3, 4])
+    np.testing.assert_array_equal(keep[sub.target], [7])
+    np.testing.assert_array_equal(keep[sub.tool_ignore], np.intersect1d(ignore, keep))
 
 
 def test_an_ensemble_without_a_cache_dir_prepares_into_the_default_cache(
