@@ -147,15 +147,18 @@ def point_line_pairs(points: np.ndarray, lines: np.ndarray) -> np.ndarray:
     return np.concatenate([p[keep, None], line[keep]], axis=1)
 
 
-def exhaustive_instances(kind: str, n: int, xy: np.ndarray, min_length: float) -> np.ndarray:
-    """Every instance of a frame with ``n`` features (N^2 for PP, N^3 PL, N^4 LL): tests only."""
+def exhaustive_instances(kind: str, n: int, xy: np.ndarray, min_length: float,
+                         tool_min_length: float = 0.0) -> np.ndarray:
+    """Every instance of a frame with ``n`` features (N^2 for PP, N^3 PL, N^4 LL): tests only.
+    A tool line is at least ``max(min_length, tool_min_length)`` long."""
     idx = np.arange(n)
     if kind == "point_to_point":
         return point_pairs(idx, idx)
     lines = lines_among(idx, xy, min_length)
     if kind == "point_to_line":
         return point_line_pairs(idx, lines)
-    return line_pairs(lines, lines)[0]
+    tool = lines_among(idx, xy, max(min_length, tool_min_length))
+    return line_pairs(tool, lines)[0]
 
 
 def orient_lines(xy_nodes: np.ndarray, kind: str) -> np.ndarray:

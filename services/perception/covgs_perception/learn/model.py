@@ -92,6 +92,10 @@ class ModelConfig:
     # and within 1.6 points even with 64 or 32: the encoder's cost is per instance
     run_instances: int | None = 128
     min_line_length: float = 12.0
+    # run time: the tool's lines at least this long (pixels; 0: min_line_length). The nail's
+    # line is two corners some 26 px apart, so the length that keeps the head's short
+    # diagonals out (their direction is the pixels' noise) cannot apply to both roles
+    tool_min_line_length: float = 0.0
     grid: tuple[int, int] | None = None  # ORB quota per tile (columns, rows); None: global
     fine_grid: bool = False  # and one corner per tile of the grid halved (FeatureExtractor)
     use_motion: bool = False  # a node input: how fast the feature moves (needs image history)
@@ -210,7 +214,8 @@ class ModelConfig:
 
 #: ModelConfig fields that only steer the selection at run time (members may differ in them)
 RUN_TIME = ("run_keypoints", "run_nodes", "run_line_nodes", "run_lines", "run_instances",
-            "min_line_length", "stick", "stick_radius", "stick_moved", "vote", "vote_radius",
+            "min_line_length", "tool_min_line_length", "stick", "stick_radius", "stick_moved",
+            "vote", "vote_radius",
             "vote_smooth", "vote_turn", "target_vote", "target_hold", "target_hold_arm",
             "self_mask", "couple", "couple_radius", "stereo", "stereo_line", "stereo_top",
             "line_snap", "line_snap_window", "line_snap_keep", "target_snap",
@@ -403,6 +408,7 @@ class TaskModel:
         self._extractors: dict[str, FeatureExtractor] = {"": self.extractor}
         self.sizes = PruneSizes(nodes=cfg.run_nodes, line_nodes=cfg.run_line_nodes,
                                 lines=cfg.run_lines, min_line_length=cfg.min_line_length,
+                                tool_min_line_length=cfg.tool_min_line_length,
                                 instances=cfg.run_instances)
         self._previous: dict[str, tuple[float | None, np.ndarray]] = {}
         self._picks: dict[str, list[_Pick | None]] = {}  # camera -> last choice per constraint
@@ -613,7 +619,8 @@ class TaskModel:
         followed = self._followed(feats, v.camera, ci, c.kind)
         follow = None if followed is None else followed[0]
         if exhaustive:
-            cand = fn.exhaustive(h0, v.coords, ns, feats.xy, self.cfg.min_line_length, v.image)
+            cand = fn.exhaustive(h0, v.coords, ns, feats.xy, self.cfg.min_line_length, v.image,
+                                 self.cfg.tool_min_line_length)
             if follow is not None:
                 cand = fn.with_instances(h0, v.coords, ns, cand, follow[None], v.image)
         else:

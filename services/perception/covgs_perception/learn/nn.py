@@ -396,6 +396,7 @@ class PruneSizes:
     nodes: int = 24  # top-M nodes per role
     lines: int = 32  # top-L lines per role (line kinds only)
     min_line_length: float = 12.0  # pixels
+    tool_min_line_length: float = 0.0  # pixels, the tool role's lines (0: min_line_length)
     explore_nodes: int = 0  # training: random extra nodes per role
     explore_lines: int = 0  # training: random extra lines per role
     line_nodes: int | None = None  # top-M nodes per line role (None: ``nodes``)
@@ -465,7 +466,8 @@ class TaskFunction(nn.Module):
                 per_role.append((np.sort(top)[:, None], node_scores[np.sort(top), r]))
                 continue
             assert self.line_head is not None
-            lines = graphs.lines_among(top, xy, sizes.min_line_length)
+            lines = graphs.lines_among(top, xy, sizes.min_line_length if r else
+                                       max(sizes.min_line_length, sizes.tool_min_line_length))
             if own is not None and not (lines == own).all(axis=1).any():
                 lines = np.concatenate([lines.reshape(-1, 2), own[None]])  # shorter now
             if len(lines) == 0:
@@ -496,11 +498,12 @@ class TaskFunction(nn.Module):
         return Candidates(inst, part)
 
     def exhaustive(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,
-                   xy: np.ndarray, min_line_length: float, image: torch.Tensor | None = None
-                   ) -> Candidates:
+                   xy: np.ndarray, min_line_length: float, image: torch.Tensor | None = None,
+                   tool_min_line_length: float = 0.0) -> Candidates:
         """Every instance of the frame (N^2, N^3 or N^4 of them), scored part by part without
         any pruning: the reference the pruned path is tested against (small N only)."""
-        inst = graphs.exhaustive_instances(self.kind, h0.shape[0], xy, min_line_length)
+        inst = graphs.exhaustive_instances(self.kind, h0.shape[0], xy, min_line_length,
+                                           tool_min_line_length)
         return Candidates(inst, self.part_scores(h0, coords, node_scores, inst, image))
 
     def part_scores(self, h0: torch.Tensor, coords: torch.Tensor, node_scores: torch.Tensor,

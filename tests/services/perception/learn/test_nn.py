@@ -84,6 +84,26 @@ def test_pruned_selection_equals_exhaustive_when_the_prune_covers_all() -> None:
         assert max(s_ex, key=lambda k: s_ex[k]) == max(s_pr, key=lambda k: s_pr[k]), kind
 
 
+def test_a_tool_lines_minimum_length_keeps_its_short_lines_out_on_both_paths() -> None:
+    torch.manual_seed(0)
+    fn = TaskFunction("line_to_line").eval()
+    n = 8
+    patches, bits, coords, xy = _inputs(n, seed=2)
+    with torch.no_grad():
+        h0, ns = fn.node_inputs(patches, bits, coords)
+        both = fn.exhaustive(h0, coords, ns, xy, 10.0)
+        ex = fn.exhaustive(h0, coords, ns, xy, 10.0, tool_min_line_length=40.0)
+        pr = fn.candidates(h0, coords, ns, xy, PruneSizes(
+            nodes=n, lines=n * n, min_line_length=10.0, tool_min_line_length=40.0))
+    for cand in (ex, pr):
+        tool = np.linalg.norm(xy[cand.inst[:, 0]] - xy[cand.inst[:, 1]], axis=1)
+        target = np.linalg.norm(xy[cand.inst[:, 2]] - xy[cand.inst[:, 3]], axis=1)
+        assert tool.min() >= 40.0 and target.min() < 40.0  # the target's lines as before
+    assert 0 < len(ex.inst) < len(both.inst)
+    assert set(_scores_by_instance(fn, h0, coords, ex)) == set(
+        _scores_by_instance(fn, h0, coords, pr))
+
+
 def test_pruning_keeps_the_best_instance_it_can_see() -> None:
     """With M < N the pruned top-1 is the best among the instances of the top-M parts."""
     torch.manual_seed(0)
