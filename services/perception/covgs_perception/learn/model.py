@@ -94,7 +94,9 @@ class ModelConfig:
     min_line_length: float = 12.0
     # run time: the tool's lines at least this long (pixels; 0: min_line_length). The nail's
     # line is two corners some 26 px apart, so the length that keeps the head's short
-    # diagonals out (their direction is the pixels' noise) cannot apply to both roles
+    # diagonals out (their direction is the pixels' noise) cannot apply to both roles. With
+    # 24 on session 44's default: LL Acc C 49.6 -> 53.8%, D 70.7 -> 77.7%, A and B within
+    # 0.5 points; not measured in the trials (README)
     tool_min_line_length: float = 0.0
     grid: tuple[int, int] | None = None  # ORB quota per tile (columns, rows); None: global
     fine_grid: bool = False  # and one corner per tile of the grid halved (FeatureExtractor)

@@ -191,8 +191,9 @@ class TrainConfig:
     # 9.6 -> 24.6% and 1.6 -> 9.7%, mean LL over A-C 47.9 -> 47.6% and 39.8 -> 50.2% (README)
     label_ignore_px: float = 0.0  # agreement: the unlabelled features within this of a PP
     # tool label that move with it (MiningConfig.tool_ignore_px, given for 640 x 480) are left
-    # out of the tool's cross-entropy, not counted as its negatives; 0: off. Of hammer B's
-    # face, 30 features a labelled frame, 13 are labelled: the rest were negatives
+    # out of the tool's cross-entropy, not counted as its negatives; 0: off. With 12 (session
+    # 46, one training): PP Acc A 43.5 -> 52.4%, C 77.2 -> 82.9%, D 75.9 -> 81.4%, B 87.8 ->
+    # 86.9%, but Table III 13 -> 7 of 40 through the line, which it does not touch (README)
     mining_scale: float | None = None  # agreement: the mining's pixel lengths (given for
     # 640 x 480) times this; None: from the image size (the simulator's view at any resolution)
     orb_grid: list[int] | None = field(default_factory=lambda: [16, 12])  # [columns, rows]:
