@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -294,17 +295,25 @@ def test_clip_each_bounds_each_constraints_gradient_on_its_own() -> None:
     assert norm(joint[1]) < 0.05 * small  # the joint norm shrinks the small one's step too
 
 
-def test_tool_line_nodes_train_the_line_roles_node_scorer() -> None:
+def _random_frame(kind: str, n: int = 12) -> tuple[TaskFunction, torch.Tensor, torch.Tensor,
+                                                   torch.Tensor, np.ndarray, Any]:
+    """An untrained function of ``kind`` on ``n`` random features: fn, h0, node scores,
+    coords, xy and its candidates (every node kept)."""
     torch.manual_seed(0)
-    fn = TaskFunction("line_to_line")
+    fn = TaskFunction(kind)
     g = np.random.default_rng(0)
-    n = 12
     patches = torch.as_tensor(g.integers(0, 255, (n, 16, 16, 3)).astype(np.uint8))
     bits = torch.as_tensor(g.choice([-1.0, 1.0], (n, 256)).astype(np.float32))
     xy = g.uniform(0, 320, (n, 2))
     coords = torch.as_tensor((xy / 160 - 1).astype(np.float32))
     h0, ns = fn.node_inputs(patches, bits, coords)
     cand = fn.candidates(h0, coords, ns, xy, PruneSizes(nodes=n, lines=16, min_line_length=1.0))
+    return fn, h0, ns, coords, xy, cand
+
+
+def test_tool_line_nodes_train_the_line_roles_node_scorer() -> None:
+    n = 12
+    fn, h0, ns, coords, xy, cand = _random_frame("line_to_line", n)
     no_tool_lines = [np.zeros((0, 2), np.int64), np.array([[0, 1]], np.int64)]
     plain = _part_losses(fn, h0, coords, ns, xy, cand, no_tool_lines)
     more = _part_losses(fn, h0, coords, ns, xy, cand, no_tool_lines,
@@ -330,16 +339,8 @@ def test_ignored_entries_are_neither_positives_nor_negatives() -> None:
 
 
 def test_the_point_tool_roles_ignored_features_leave_its_node_term() -> None:
-    torch.manual_seed(0)
-    fn = TaskFunction("point_to_point")
-    g = np.random.default_rng(0)
     n = 12
-    patches = torch.as_tensor(g.integers(0, 255, (n, 16, 16, 3)).astype(np.uint8))
-    bits = torch.as_tensor(g.choice([-1.0, 1.0], (n, 256)).astype(np.float32))
-    xy = g.uniform(0, 320, (n, 2))
-    coords = torch.as_tensor((xy / 160 - 1).astype(np.float32))
-    h0, ns = fn.node_inputs(patches, bits, coords)
-    cand = fn.candidates(h0, coords, ns, xy, PruneSizes(nodes=n, lines=16, min_line_length=1.0))
+    fn, h0, ns, coords, xy, cand = _random_frame("point_to_point", n)
     parts = [np.array([[2]]), np.array([[7]])]
     out = _part_losses(fn, h0, coords, ns, xy, cand, parts, tool_ignore=np.array([4, 5]))
     keep = [i for i in range(n) if i not in (4, 5)]
